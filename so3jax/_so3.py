@@ -1,0 +1,531 @@
+r"""SO(3) and so(3) on rotation matrices: exp, log, Jacobians, group operations.
+
+Conventions: active rotations acting on column vectors (``apply(R, v) = R @ v``);
+rotation vectors w = theta n in radians; right perturbation is the default of
+``rplus``/``rminus``, the left one has its own names. Jacobians follow Solà et al.,
+"A micro Lie theory for state estimation in robotics", arXiv:1812.01537 (2018).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+from jax.typing import ArrayLike
+
+from ._coeffs import (
+    jacobian_inverse_coeff,
+    sin_remainder_over_cube,
+    sinc,
+    versine_over_sq,
+)
+from ._numerics import (
+    broadcast_batch,
+    check_shape,
+    compute_dtype,
+    default_atol,
+    default_float,
+    float_dtype,
+    prepare,
+    safe_norm,
+)
+from ._quat import from_matrix_raw, random_raw, to_matrix_raw, to_rotvec_raw
+from ._skew import hat_raw
+
+# ---------------------------------------------------------------------------
+# Raw kernels shared with other modules (prepared inputs, no checks)
+# ---------------------------------------------------------------------------
+
+
+def matmul_raw(A: Array, B: Array) -> Array:
+    """Batched 3x3 products with explicit broadcasting of the leading axes."""
+    A, B = broadcast_batch((A, 2), (B, 2))
+    return jnp.einsum("...ij,...jk->...ik", A, B)
+
+
+def transpose(R: Array) -> Array:
+    return jnp.swapaxes(R, -1, -2)
+
+
+def matvec_raw(R: Array, v: Array) -> Array:
+    R, v = broadcast_batch((R, 2), (v, 1))
+    return jnp.einsum("...ij,...j->...i", R, v)
+
+
+def exp_raw(w: Array) -> Array:
+    """Rodrigues: cos t I + (sin t / t) [w]x + ((1 - cos t) / t^2) w w^T."""
+    theta_sq = jnp.sum(w * w, axis=-1)
+    a = sinc(theta_sq)
+    b = versine_over_sq(theta_sq)
+    c = 1.0 - b * theta_sq
+    x, y, z = w[..., 0], w[..., 1], w[..., 2]
+    bx, by, bz = b * x, b * y, b * z
+    ax, ay, az = a * x, a * y, a * z
+    bxy, bxz, byz = bx * y, bx * z, by * z
+    return jnp.stack(
+        [
+            jnp.stack([c + bx * x, bxy - az, bxz + ay], axis=-1),
+            jnp.stack([bxy + az, c + by * y, byz - ax], axis=-1),
+            jnp.stack([bxz - ay, byz + ax, c + bz * z], axis=-1),
+        ],
+        axis=-2,
+    )
+
+
+def log_raw(R: Array) -> Array:
+    """Via the branchless matrix -> quaternion map, then 2 atan2(|v|, w) v / |v|."""
+    return to_rotvec_raw(from_matrix_raw(R))
+
+
+def _jacobian(w: Array, c1: Array, c2: Array) -> Array:
+    """I + c1 [w]x + c2 [w]x^2, with [w]x^2 = w w^T - |w|^2 I."""
+    theta_sq = jnp.sum(w * w, axis=-1)
+    W = hat_raw(w)
+    WW = w[..., :, None] * w[..., None, :] - theta_sq[..., None, None] * jnp.eye(3, dtype=w.dtype)
+    return jnp.eye(3, dtype=w.dtype) + c1[..., None, None] * W + c2[..., None, None] * WW
+
+
+def right_jacobian_raw(w: Array) -> Array:
+    theta_sq = jnp.sum(w * w, axis=-1)
+    return _jacobian(w, -versine_over_sq(theta_sq), sin_remainder_over_cube(theta_sq))
+
+
+def right_jacobian_inverse_raw(w: Array) -> Array:
+    theta_sq = jnp.sum(w * w, axis=-1)
+    return _jacobian(w, jnp.full_like(theta_sq, 0.5), jacobian_inverse_coeff(theta_sq))
+
+
+# ---------------------------------------------------------------------------
+# Public API
+# ---------------------------------------------------------------------------
+
+
+def exp(w: ArrayLike) -> Array:
+    r"""Exponential map so(3) -> SO(3) (Rodrigues' formula).
+
+    exp([w]x) = I + sin(t)/t [w]x + (1 - cos t)/t^2 [w]x^2, t = |w|; written
+    cos t I + sin(t)/t [w]x + (1 - cos t)/t^2 w w^T with 1 - cos t = 2 sin^2(t/2).
+    Smooth at w = 0 (Taylor branches), all derivatives finite.
+
+    Args:
+        w: rotation vectors theta n, radians, shape (..., 3).
+
+    Returns:
+        Rotation matrices, shape (..., 3, 3).
+
+    References:
+        Solà et al. 2018, arXiv:1812.01537, Eq. (77).
+    """
+    (w,), dtype = prepare("exp", ("w", w, (3,)))
+    return exp_raw(w).astype(dtype)
+
+
+def log(R: ArrayLike) -> Array:
+    r"""Logarithm map SO(3) -> so(3), as a rotation vector with norm in [0, pi].
+
+    Computes vee(logm(R)). The rotation is converted to a unit quaternion (w, v) by the
+    branchless Shepperd/Markley method, then theta = 2 atan2(|v|, |w|) and
+    log(R) = theta v / |v|. No arccos of the trace: accurate to a few ulp on all of
+    [0, pi] in float32, including near pi, with finite derivatives at 0 and pi.
+    At exactly pi the sign of the result is the one with w >= 0 in the quaternion.
+
+    Args:
+        R: rotation matrices, shape (..., 3, 3).
+
+    Returns:
+        Rotation vectors, shape (..., 3).
+
+    References:
+        Solà et al. 2018, arXiv:1812.01537, Eq. (78); Markley 2008.
+    """
+    (R,), dtype = prepare("log", ("R", R, (3, 3)))
+    return log_raw(R).astype(dtype)
+
+
+def identity(shape: Sequence[int] = (), dtype=None) -> Array:
+    """Identity rotations, shape (*shape, 3, 3), of ``dtype`` (default: JAX's default float)."""
+    dtype = jnp.dtype(dtype) if dtype is not None else default_float()
+    return jnp.broadcast_to(jnp.eye(3, dtype=dtype), (*tuple(shape), 3, 3))
+
+
+def inverse(R: ArrayLike) -> Array:
+    """Inverse rotation R^-1 = R^T, shape (..., 3, 3)."""
+    (R,), dtype = prepare("inverse", ("R", R, (3, 3)))
+    return transpose(R).astype(dtype)
+
+
+def compose(R1: ArrayLike, R2: ArrayLike) -> Array:
+    """Composition R1 @ R2 (apply R2 first), broadcasting the leading axes.
+
+    Args:
+        R1, R2: rotation matrices, shapes (..., 3, 3) that broadcast.
+
+    Returns:
+        R1 R2, shape (broadcast(...), 3, 3).
+    """
+    (R1, R2), dtype = prepare("compose", ("R1", R1, (3, 3)), ("R2", R2, (3, 3)))
+    return matmul_raw(R1, R2).astype(dtype)
+
+
+def apply(R: ArrayLike, v: ArrayLike) -> Array:
+    """Rotate vectors: R @ v (active rotation of column vectors).
+
+    Args:
+        R: rotation matrices, shape (..., 3, 3).
+        v: vectors, shape (..., 3); leading axes broadcast with R's.
+
+    Returns:
+        R v, shape (broadcast(...), 3).
+    """
+    (R, v), dtype = prepare("apply", ("R", R, (3, 3)), ("v", v, (3,)))
+    return matvec_raw(R, v).astype(dtype)
+
+
+def between(R1: ArrayLike, R2: ArrayLike) -> Array:
+    """Relative rotation R1^T R2 (so that R1 @ between(R1, R2) = R2), shape (..., 3, 3)."""
+    (R1, R2), dtype = prepare("between", ("R1", R1, (3, 3)), ("R2", R2, (3, 3)))
+    return matmul_raw(transpose(R1), R2).astype(dtype)
+
+
+def adjoint(R: ArrayLike) -> Array:
+    r"""Adjoint matrix of SO(3): Ad_R = R, since R [w]x R^T = [R w]x.
+
+    Moves a tangent vector from the right to the left: R exp(w) = exp(Ad_R w) R.
+
+    Args:
+        R: rotation matrices, shape (..., 3, 3).
+
+    Returns:
+        Ad_R, shape (..., 3, 3).
+
+    References:
+        Solà et al. 2018, arXiv:1812.01537, Eq. (139).
+    """
+    (R,), dtype = prepare("adjoint", ("R", R, (3, 3)))
+    return R.astype(dtype)
+
+
+def rplus(R: ArrayLike, d: ArrayLike) -> Array:
+    """Right plus: R exp(d), d in the local (body) frame. Shapes (..., 3, 3), (..., 3)."""
+    (R, d), dtype = prepare("rplus", ("R", R, (3, 3)), ("d", d, (3,)))
+    return matmul_raw(R, exp_raw(d)).astype(dtype)
+
+
+def rminus(R1: ArrayLike, R2: ArrayLike) -> Array:
+    """Right minus: log(R2^T R1), so that rplus(R2, rminus(R1, R2)) = R1. Shape (..., 3)."""
+    (R1, R2), dtype = prepare("rminus", ("R1", R1, (3, 3)), ("R2", R2, (3, 3)))
+    return log_raw(matmul_raw(transpose(R2), R1)).astype(dtype)
+
+
+def lplus(R: ArrayLike, d: ArrayLike) -> Array:
+    """Left plus: exp(d) R, d in the global (world) frame. Shapes (..., 3, 3), (..., 3)."""
+    (R, d), dtype = prepare("lplus", ("R", R, (3, 3)), ("d", d, (3,)))
+    return matmul_raw(exp_raw(d), R).astype(dtype)
+
+
+def lminus(R1: ArrayLike, R2: ArrayLike) -> Array:
+    """Left minus: log(R1 R2^T), so that lplus(R2, lminus(R1, R2)) = R1. Shape (..., 3)."""
+    (R1, R2), dtype = prepare("lminus", ("R1", R1, (3, 3)), ("R2", R2, (3, 3)))
+    return log_raw(matmul_raw(R1, transpose(R2))).astype(dtype)
+
+
+def right_jacobian(w: ArrayLike) -> Array:
+    r"""Right Jacobian of SO(3).
+
+    exp(w + d) ≈ exp(w) exp(J_r(w) d) for small d;
+    J_r = I - (1 - cos t)/t^2 [w]x + (t - sin t)/t^3 [w]x^2, t = |w|.
+
+    Args:
+        w: rotation vectors, radians, shape (..., 3).
+
+    Returns:
+        J_r, shape (..., 3, 3). Equals left_jacobian(-w) and left_jacobian(w)^T.
+
+    References:
+        Solà et al. 2018, arXiv:1812.01537, Eq. (143).
+    """
+    (w,), dtype = prepare("right_jacobian", ("w", w, (3,)))
+    return right_jacobian_raw(w).astype(dtype)
+
+
+def left_jacobian(w: ArrayLike) -> Array:
+    r"""Left Jacobian of SO(3).
+
+    exp(w + d) ≈ exp(J_l(w) d) exp(w) for small d;
+    J_l = I + (1 - cos t)/t^2 [w]x + (t - sin t)/t^3 [w]x^2, t = |w|.
+    It is also the V matrix of SE(3)'s exponential.
+
+    Args:
+        w: rotation vectors, radians, shape (..., 3).
+
+    Returns:
+        J_l, shape (..., 3, 3). Equals right_jacobian(-w).
+
+    References:
+        Solà et al. 2018, arXiv:1812.01537, Eq. (145).
+    """
+    (w,), dtype = prepare("left_jacobian", ("w", w, (3,)))
+    return right_jacobian_raw(-w).astype(dtype)
+
+
+def right_jacobian_inverse(w: ArrayLike) -> Array:
+    r"""Inverse of the right Jacobian of SO(3).
+
+    log(exp(w) exp(d)) ≈ w + J_r^-1(w) d for small d;
+    J_r^-1 = I + [w]x / 2 + (1 - (t/2) cot(t/2)) / t^2 [w]x^2, t = |w|.
+    Finite for t < 2 pi (log returns t <= pi).
+
+    Args:
+        w: rotation vectors, radians, shape (..., 3).
+
+    Returns:
+        J_r^-1, shape (..., 3, 3).
+
+    References:
+        Solà et al. 2018, arXiv:1812.01537, Eq. (144).
+    """
+    (w,), dtype = prepare("right_jacobian_inverse", ("w", w, (3,)))
+    return right_jacobian_inverse_raw(w).astype(dtype)
+
+
+def left_jacobian_inverse(w: ArrayLike) -> Array:
+    r"""Inverse of the left Jacobian of SO(3).
+
+    log(exp(d) exp(w)) ≈ w + J_l^-1(w) d for small d;
+    J_l^-1 = I - [w]x / 2 + (1 - (t/2) cot(t/2)) / t^2 [w]x^2, t = |w|.
+
+    Args:
+        w: rotation vectors, radians, shape (..., 3).
+
+    Returns:
+        J_l^-1, shape (..., 3, 3). Equals right_jacobian_inverse(-w).
+
+    References:
+        Solà et al. 2018, arXiv:1812.01537, Eq. (146).
+    """
+    (w,), dtype = prepare("left_jacobian_inverse", ("w", w, (3,)))
+    return right_jacobian_inverse_raw(-w).astype(dtype)
+
+
+def apply_jacobian(R: ArrayLike, v: ArrayLike) -> Array:
+    r"""The linearised rotation Jacobian: d/dd apply(lplus(R, d), v) at d = 0.
+
+    exp(d) R v ≈ R v + d x (R v), so the Jacobian is -[R v]x. At R = I this is the
+    seed lecture's d(R v)/dw = -[v]x.
+
+    Args:
+        R: rotation matrices, shape (..., 3, 3).
+        v: vectors, shape (..., 3).
+
+    Returns:
+        -hat(R v), shape (broadcast(...), 3, 3).
+    """
+    (R, v), dtype = prepare("apply_jacobian", ("R", R, (3, 3)), ("v", v, (3,)))
+    return (-hat_raw(matvec_raw(R, v))).astype(dtype)
+
+
+def distance(R1: ArrayLike, R2: ArrayLike) -> Array:
+    r"""Geodesic distance: the angle of R1^T R2, in [0, pi].
+
+    theta = 2 atan2(|v|, |w|) with (w, v) the quaternion of R1^T R2: accurate for tiny
+    angles (no arccos of a trace near 3) and near pi. Its gradient at R1 = R2, where
+    the angle is not differentiable, is 0.
+
+    Args:
+        R1, R2: rotation matrices, shapes (..., 3, 3) that broadcast.
+
+    Returns:
+        Angles in radians, shape (broadcast(...)).
+    """
+    (R1, R2), dtype = prepare("distance", ("R1", R1, (3, 3)), ("R2", R2, (3, 3)))
+    q = from_matrix_raw(matmul_raw(transpose(R1), R2))
+    angle = 2.0 * jnp.arctan2(safe_norm(q[..., 1:]), jnp.abs(q[..., 0]))
+    return angle.astype(dtype)
+
+
+def slerp(R1: ArrayLike, R2: ArrayLike, t: ArrayLike) -> Array:
+    r"""Geodesic interpolation R1 exp(t log(R1^T R2)).
+
+    t = 0 gives R1, t = 1 gives R2, other t (also outside [0, 1]) extrapolate along
+    the shortest geodesic. Consistent with ``quat.slerp`` of the corresponding
+    quaternions.
+
+    Args:
+        R1, R2: rotation matrices, shapes (..., 3, 3).
+        t: interpolation parameters, shape (...); broadcasts with the batch axes.
+
+    Returns:
+        Rotation matrices, shape (broadcast(...), 3, 3).
+    """
+    (R1, R2, t), dtype = prepare(
+        "slerp", ("R1", R1, (3, 3)), ("R2", R2, (3, 3)), ("t", t, ())
+    )
+    w = log_raw(matmul_raw(transpose(R1), R2))
+    w, t = broadcast_batch((w, 1), (t, 0))
+    return matmul_raw(R1, exp_raw(t[..., None] * w)).astype(dtype)
+
+
+def _axis_rotation(fn: str, a: ArrayLike, axis: int) -> Array:
+    (a,), dtype = prepare(fn, ("angle", a, ()))
+    c, s = jnp.cos(a), jnp.sin(a)
+    one, zero = jnp.ones_like(a), jnp.zeros_like(a)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    rows = [[zero, zero, zero] for _ in range(3)]
+    rows[axis][axis] = one
+    rows[i][i], rows[i][j] = c, -s
+    rows[j][i], rows[j][j] = s, c
+    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2).astype(dtype)
+
+
+def rx(angle: ArrayLike) -> Array:
+    """Counter-clockwise rotation about x: [[1, 0, 0], [0, c, -s], [0, s, c]], shape (..., 3, 3)."""
+    return _axis_rotation("rx", angle, 0)
+
+
+def ry(angle: ArrayLike) -> Array:
+    """Counter-clockwise rotation about y: [[c, 0, s], [0, 1, 0], [-s, 0, c]], shape (..., 3, 3)."""
+    return _axis_rotation("ry", angle, 1)
+
+
+def rz(angle: ArrayLike) -> Array:
+    """Counter-clockwise rotation about z: [[c, -s, 0], [s, c, 0], [0, 0, 1]], shape (..., 3, 3)."""
+    return _axis_rotation("rz", angle, 2)
+
+
+def from_axis_angle(axis: ArrayLike, angle: ArrayLike) -> Array:
+    r"""Rotation by ``angle`` about ``axis``: exp(angle * axis / |axis|).
+
+    The axis is normalised here; a zero axis gives the identity.
+
+    Args:
+        axis: rotation axes, shape (..., 3).
+        angle: angles in radians, shape (...); broadcasts with the axes' batch.
+
+    Returns:
+        Rotation matrices, shape (broadcast(...), 3, 3).
+    """
+    (axis, angle), dtype = prepare(
+        "from_axis_angle", ("axis", axis, (3,)), ("angle", angle, ())
+    )
+    norm = safe_norm(axis, keepdims=True)
+    unit = axis / jnp.where(norm > 0, norm, 1.0)
+    unit, angle = broadcast_batch((unit, 1), (angle, 0))
+    return exp_raw(angle[..., None] * unit).astype(dtype)
+
+
+def to_axis_angle(R: ArrayLike) -> tuple[Array, Array]:
+    r"""Unit axis and angle in [0, pi] of a rotation, from the quaternion (w, v) of R.
+
+    angle = 2 atan2(|v|, w) (w >= 0), axis = v / |v|. At the identity the axis is
+    undefined and (1, 0, 0) is returned; at angle pi the axis is defined up to sign.
+
+    Args:
+        R: rotation matrices, shape (..., 3, 3).
+
+    Returns:
+        (axis, angle): shapes (..., 3) and (...).
+    """
+    (R,), dtype = prepare("to_axis_angle", ("R", R, (3, 3)))
+    q = from_matrix_raw(R)
+    v = q[..., 1:]
+    norm = safe_norm(v, keepdims=True)
+    positive = norm > 0
+    x_axis = jnp.zeros_like(v).at[..., 0].set(1.0)
+    axis = jnp.where(positive, v / jnp.where(positive, norm, 1.0), x_axis)
+    angle = 2.0 * jnp.arctan2(norm[..., 0], q[..., 0])
+    return axis.astype(dtype), angle.astype(dtype)
+
+
+@jax.custom_jvp
+def _project_raw(M: Array) -> Array:
+    U, _, Vt = jnp.linalg.svd(M)
+    d = jnp.linalg.det(jnp.einsum("...ij,...jk->...ik", U, Vt))
+    U = U.at[..., :, 2].multiply(jnp.where(d < 0, -1.0, 1.0)[..., None])
+    return jnp.einsum("...ij,...jk->...ik", U, Vt)
+
+
+@_project_raw.defjvp
+def _project_jvp(primals, tangents):
+    # With the signed SVD M = U' S' V^T, R = U' V^T and dR = U' A V^T, where
+    # A_ij = (X_ij - X_ji) / (s'_i + s'_j), X = U'^T dM V. Only sums of singular
+    # values appear, so the derivative is finite at rotations (repeated s = 1),
+    # where the generic SVD derivative divides by s_i^2 - s_j^2 = 0.
+    (M,), (dM,) = primals, tangents
+    U, s, Vt = jnp.linalg.svd(M)
+    d = jnp.where(jnp.linalg.det(jnp.einsum("...ij,...jk->...ik", U, Vt)) < 0, -1.0, 1.0)
+    U = U.at[..., :, 2].multiply(d[..., None])
+    s = s.at[..., 2].multiply(d)
+    V = transpose(Vt)
+    X = jnp.einsum("...ji,...jk,...kl->...il", U, dM, V)
+    A = (X - transpose(X)) / (s[..., :, None] + s[..., None, :] + jnp.eye(3, dtype=s.dtype))
+    R = jnp.einsum("...ij,...jk->...ik", U, Vt)
+    return R, jnp.einsum("...ij,...jk,...kl->...il", U, A, Vt)
+
+
+def project(M: ArrayLike) -> Array:
+    r"""Nearest rotation in the Frobenius norm (the 9D representation's mapping).
+
+    With the SVD M = U S V^T: R = U diag(1, 1, det(U V^T)) V^T, the orthogonal
+    Procrustes solution with the determinant fixed. A custom derivative (that of the
+    polar factor) keeps the gradient finite at rotations, where the singular values
+    repeat; it is singular only where the problem is (s_2 + det s_3 = 0).
+
+    Args:
+        M: matrices, shape (..., 3, 3).
+
+    Returns:
+        Rotation matrices, shape (..., 3, 3).
+
+    References:
+        Levinson et al. 2020, "An analysis of SVD for deep rotation estimation",
+        NeurIPS; Higham 1986 (polar decomposition).
+    """
+    (M,), dtype = prepare("project", ("M", M, (3, 3)))
+    return _project_raw(M).astype(dtype)
+
+
+def is_rotation(R: ArrayLike, atol: float | None = None) -> Array:
+    r"""Whether R is a rotation: max |R^T R - I| <= atol and |det R - 1| <= atol.
+
+    Traceable (returns a boolean array; works under jit). NaN gives False.
+
+    Args:
+        R: matrices, shape (..., 3, 3).
+        atol: tolerance; default sqrt(eps) of the dtype (3.5e-4 float32, 1.5e-8 float64).
+
+    Returns:
+        Booleans, shape (...).
+    """
+    R = jnp.asarray(R)
+    check_shape("is_rotation", "R", R, (3, 3))
+    dtype = float_dtype(R)
+    R = R.astype(compute_dtype(dtype))
+    tol = default_atol(dtype) if atol is None else atol
+    err = jnp.einsum("...ji,...jk->...ik", R, R) - jnp.eye(3, dtype=R.dtype)
+    orth = jnp.max(jnp.abs(err), axis=(-2, -1)) <= tol
+    det = jnp.linalg.det(R)
+    return orth & (jnp.abs(det - 1.0) <= tol)
+
+
+def random(key: Array, shape: Sequence[int] = (), dtype=None) -> Array:
+    r"""Haar-uniform random rotations, reproducible from ``key``.
+
+    Shoemake's uniform unit quaternions mapped to matrices.
+
+    Args:
+        key: a ``jax.random`` key.
+        shape: batch shape.
+        dtype: floating dtype (default: JAX's default float).
+
+    Returns:
+        Rotation matrices, shape (*shape, 3, 3).
+
+    References:
+        Shoemake 1992, "Uniform random rotations", Graphics Gems III.
+    """
+    dtype = jnp.dtype(dtype) if dtype is not None else default_float()
+    q = random_raw(key, tuple(shape), dtype)
+    return to_matrix_raw(q).astype(dtype)
+
