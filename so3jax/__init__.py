@@ -37,4 +37,15 @@ from ._so3 import (
     to_axis_angle as to_axis_angle,
 )
 
+from ._align import (
+    align_vectors as align_vectors,
+    align_vectors_rmsd as align_vectors_rmsd,
+    umeyama as umeyama,
+)
+from ._mean import (
+    chordal_mean as chordal_mean,
+    geodesic_mean as geodesic_mean,
+    geodesic_median as geodesic_median,
+)
+
 __version__ = "0.1.0"

@@ -1,0 +1,268 @@
+r"""Averages of rotations: chordal (L2 in the embedding), geodesic (Karcher) and the
+robust geodesic median (L1), all reducing over axis -3 of (..., n, 3, 3).
+
+The iterative averages run a ``lax.while_loop`` on inputs with their gradient
+stopped, then take one final step whose derivative is the implicit-function one at
+the fixed point (the value is the loop's): forward and reverse mode both work and
+cost one linear solve, not a trip back through the iterations.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+from jax.typing import ArrayLike
+
+from ._align import check_samples, prepare_weights
+from ._coeffs import jacobian_inverse_coeff
+from ._numerics import broadcast_batch, eps, prepare
+from ._skew import hat_raw
+from ._so3 import _project_raw, exp_raw, log_raw, matmul_raw, transpose
+
+
+def _prepare_samples(fn: str, R: ArrayLike, weights: ArrayLike | None):
+    (R,), dtype = prepare(fn, ("R", R, (3, 3)))
+    check_samples(fn, "R", R, (3, 3))
+    w = prepare_weights(fn, weights, R.shape[-3], R.dtype)
+    R, w = broadcast_batch((R, 2), (w, 0))
+    return R, w, dtype
+
+
+def chordal_mean_raw(R: Array, w: Array) -> Array:
+    return _project_raw(jnp.einsum("...n,...nij->...ij", w, R))
+
+
+def _residuals(X: Array, R: Array) -> Array:
+    """r_i = log(X^T R_i), the samples in the tangent space at X (right/body frame)."""
+    return log_raw(matmul_raw(transpose(X)[..., None, :, :], R))
+
+
+def _left_jacobian_inverse(r: Array) -> Array:
+    """J_l^-1(r) = I - [r]x / 2 + c(t^2) (r r^T - t^2 I), c = (1 - (t/2) cot(t/2)) / t^2."""
+    theta_sq = jnp.sum(r * r, axis=-1)[..., None, None]
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=r.dtype), r.shape[:-1] + (3, 3))
+    outer = r[..., :, None] * r[..., None, :]
+    return eye - 0.5 * hat_raw(r) + jacobian_inverse_coeff(theta_sq) * (outer - theta_sq * eye)
+
+
+def _default_tol(x: Array) -> float:
+    # eps^0.8: 3e-13 rad in float64, 3e-6 rad in float32, above the rounding floor
+    # of a sum of logarithms yet well below any statistical error.
+    return eps(x) ** 0.8
+
+
+def _loop(step, X0: Array, tol: float, max_iter: int) -> Array:
+    """Iterate X <- X exp(step(X)) until every |step| < tol or max_iter steps."""
+
+    def cond(state):
+        _, it, size = state
+        return (it < max_iter) & jnp.any(size >= tol)
+
+    def body(state):
+        X, it, _ = state
+        d = step(X)
+        size = jnp.sqrt(jnp.sum(d * d, axis=-1))
+        return matmul_raw(X, exp_raw(d)), it + 1, size
+
+    size0 = jnp.full(X0.shape[:-2], jnp.inf, dtype=X0.dtype)
+    X, _, _ = jax.lax.while_loop(cond, body, (X0, jnp.asarray(0), size0))
+    return X
+
+
+def _solve3(M: Array, v: Array) -> Array:
+    return jnp.linalg.solve(M, v[..., None])[..., 0]
+
+
+def _implicit_step(X: Array, M: Array, F: Array) -> Array:
+    r"""X exp(d - d) with d = M^-1 F: the value X, the derivative X [M^-1 dF]x.
+
+    At a fixed point F(X, R_i, w_i) = 0 with dF/d(step) = M, this is the exact first
+    derivative of the solution (implicit function theorem).
+    """
+    d = _solve3(M, F)
+    return matmul_raw(X, exp_raw(d - jax.lax.stop_gradient(d)))
+
+
+def geodesic_mean_raw(R: Array, w: Array, tol: float, max_iter: int) -> Array:
+    R_c, w_c = jax.lax.stop_gradient(R), jax.lax.stop_gradient(w)
+    total = jnp.sum(w_c, axis=-1)[..., None]
+
+    def gauss_newton(X):
+        # Residuals r_i(d) = log(exp(-d) X^T R_i) ≈ r_i - J_l^-1(r_i) d; the normal
+        # equations use J^T r = r (J_l^-1(r)^T r = r).
+        r = _residuals(X, R_c)
+        J = _left_jacobian_inverse(r)
+        N = jnp.einsum("...n,...nki,...nkj->...ij", w_c, J, J)
+        g = jnp.einsum("...n,...ni->...i", w_c, r)
+        # Scaled by 1/W so that tol measures an angle, whatever the weights' units.
+        return _solve3(N / total[..., None], g / total)
+
+    X = _loop(gauss_newton, chordal_mean_raw(R_c, w_c), tol, max_iter)
+    r = _residuals(X, R)
+    F = jnp.einsum("...n,...ni->...i", w, r)
+    M = jnp.einsum("...n,...nij->...ij", w_c, _left_jacobian_inverse(jax.lax.stop_gradient(r)))
+    return _implicit_step(X, M, F)
+
+
+def _weiszfeld_parts(X: Array, R: Array, w: Array, near: float):
+    """Unit directions and distances to the samples, with the samples at X set apart."""
+    r = _residuals(X, R)
+    dist_sq = jnp.sum(r * r, axis=-1)
+    at_x = dist_sq < near * near
+    dist = jnp.sqrt(jnp.where(at_x, 1.0, dist_sq))
+    w_away = jnp.where(at_x, 0.0, w)
+    u = r / dist[..., None]
+    return r, u, dist, at_x, w_away
+
+
+def geodesic_median_raw(R: Array, w: Array, tol: float, max_iter: int) -> Array:
+    R_c, w_c = jax.lax.stop_gradient(R), jax.lax.stop_gradient(w)
+    # Closer than this to a sample, X is taken to be on it (eps^(2/3): 4e-11 rad
+    # in float64, 2e-5 rad in float32, above the rounding of log near the identity).
+    near = eps(R) ** (2.0 / 3.0)
+
+    def vardi_zhang(X):
+        # Weiszfeld step T among the samples away from X; a sample on X (weight eta)
+        # shrinks it by (1 - eta / |pull|)^+ and stops it where X is the median
+        # (Vardi and Zhang 2000), so there is never a division by a zero distance.
+        _, u, dist, at_x, w_away = _weiszfeld_parts(X, R_c, w_c, near)
+        pull = jnp.einsum("...n,...ni->...i", w_away, u)
+        inv = jnp.sum(w_away / dist, axis=-1)
+        T = pull / jnp.where(inv > 0, inv, 1.0)[..., None]
+        eta = jnp.sum(jnp.where(at_x, w_c, 0.0), axis=-1)
+        pull_norm = jnp.sqrt(jnp.sum(pull * pull, axis=-1))
+        shrink = jnp.maximum(0.0, 1.0 - eta / jnp.where(pull_norm > 0, pull_norm, 1.0))
+        shrink = jnp.where(pull_norm > 0, shrink, 0.0)
+        return shrink[..., None] * T
+
+    X = _loop(vardi_zhang, chordal_mean_raw(R_c, w_c), tol, max_iter)
+
+    r, u, dist, at_x, w_away = _weiszfeld_parts(X, R, w, near)
+    on_sample = jnp.any(at_x, axis=-1)
+    # Not on a sample: F = sum w_i u_i = 0, dF/d(step) = sum w_i (I - u u^T) J_l^-1(r_i) / |r_i|.
+    F = jnp.einsum("...n,...ni->...i", w_away, u)
+    u_c, r_c, dist_c = (jax.lax.stop_gradient(x) for x in (u, r, dist))
+    outer = u_c[..., :, None] * u_c[..., None, :]
+    P = jnp.broadcast_to(jnp.eye(3, dtype=R.dtype), outer.shape) - outer
+    M = jnp.einsum(
+        "...n,...nij,...njk->...ik",
+        jax.lax.stop_gradient(w_away) / dist_c,
+        P,
+        _left_jacobian_inverse(r_c),
+    )
+    M = jnp.where(
+        on_sample[..., None, None], jnp.broadcast_to(jnp.eye(3, dtype=M.dtype), M.shape), M
+    )
+    free = _implicit_step(X, M, jnp.where(on_sample[..., None], 0.0, F))
+    # On a sample: the median is that sample and moves with it (several coincident
+    # samples: their weighted tangent average).
+    w_on = jnp.where(at_x, w, 0.0)
+    eta = jnp.sum(w_on, axis=-1)
+    r_on = jnp.einsum("...n,...ni->...i", w_on, r) / jnp.where(eta > 0, eta, 1.0)[..., None]
+    snapped = matmul_raw(X, exp_raw(jnp.where(on_sample[..., None], r_on, 0.0)))
+    return jnp.where(on_sample[..., None, None], snapped, free)
+
+
+# ---------------------------------------------------------------------------
+# Public API
+# ---------------------------------------------------------------------------
+
+
+def chordal_mean(R: ArrayLike, weights: ArrayLike | None = None) -> Array:
+    r"""Chordal L2 mean: argmin over SO(3) of sum_i w_i |R - R_i|_F^2.
+
+    Closed form: the nearest rotation to M = sum_i w_i R_i (``project``: SVD with the
+    determinant fixed). Since |R(p) - R(q)|_F^2 = 8 (1 - (p.q)^2) for unit quaternions,
+    this equals the quaternion eigenvector mean of Markley et al. 2007 (scipy's
+    ``Rotation.mean``). Derivatives are finite wherever the mean is unique
+    (s_2 + det s_3 > 0 for the singular values of M).
+
+    Args:
+        R: rotation matrices, shape (..., n, 3, 3); the mean is over axis -3.
+        weights: non-negative weights, shape (..., n), default all ones.
+
+    Returns:
+        Rotation matrices, shape (..., 3, 3).
+
+    References:
+        Hartley, Trumpf, Dai, Li 2013, "Rotation averaging", IJCV 103, Sec. 5.3;
+        Markley, Cheng, Crassidis, Oshman 2007, "Averaging quaternions", JGCD 30(4).
+    """
+    R, w, dtype = _prepare_samples("chordal_mean", R, weights)
+    return chordal_mean_raw(R, w).astype(dtype)
+
+
+def geodesic_mean(
+    R: ArrayLike,
+    weights: ArrayLike | None = None,
+    *,
+    tol: float | None = None,
+    max_iter: int = 50,
+) -> Array:
+    r"""Geodesic (Karcher, Fréchet L2) mean: argmin over SO(3) of sum_i w_i d(R, R_i)^2.
+
+    Stationarity: sum_i w_i log(R^T R_i) = 0. Riemannian Gauss-Newton from the chordal
+    mean: with r_i = log(R^T R_i) and J_i = J_l^-1(r_i),
+    d = (sum_i w_i J_i^T J_i)^-1 sum_i w_i r_i, R <- R exp(d), in a ``lax.while_loop``
+    until every |d| < tol or ``max_iter`` steps. The mean is unique for samples
+    within a geodesic ball of radius pi/2 (Karcher 1977); outside that the iteration
+    finds a local minimiser. The derivative is the implicit one at the result
+    (first order exact at a converged stationary point).
+
+    Args:
+        R: rotation matrices, shape (..., n, 3, 3); the mean is over axis -3.
+        weights: non-negative weights, shape (..., n), default all ones.
+        tol: stopping threshold on the step, radians; default eps^0.8 of the dtype
+            (3e-13 float64, 3e-6 float32).
+        max_iter: iteration cap.
+
+    Returns:
+        Rotation matrices, shape (..., 3, 3).
+
+    References:
+        Hartley, Trumpf, Dai, Li 2013, "Rotation averaging", IJCV 103, Sec. 5.1
+        (Algorithm 1); Manton 2004, "A globally convergent numerical algorithm for
+        computing the centre of mass on compact Lie groups", ICARCV.
+    """
+    R, w, dtype = _prepare_samples("geodesic_mean", R, weights)
+    tol = _default_tol(R) if tol is None else tol
+    return geodesic_mean_raw(R, w, tol, max_iter).astype(dtype)
+
+
+def geodesic_median(
+    R: ArrayLike,
+    weights: ArrayLike | None = None,
+    *,
+    tol: float | None = None,
+    max_iter: int = 200,
+) -> Array:
+    r"""Geodesic median (robust L1 mean): argmin over SO(3) of sum_i w_i d(R, R_i).
+
+    Weiszfeld on SO(3) from the chordal mean: with r_i = log(R^T R_i),
+    d = (sum_i w_i r_i / |r_i|) / (sum_i w_i / |r_i|), R <- R exp(d). Samples on the
+    iterate (|r_i| < eps^(2/3)) are set apart by the Vardi-Zhang rule: with their
+    total weight eta and the pull p = sum_others w_i r_i / |r_i|, the step is scaled
+    by max(0, 1 - eta / |p|), which keeps the iterate on a sample that is the median
+    (|p| <= eta) and moves it off one that is not. No distance is ever divided by
+    when zero. A result on a sample is that sample exactly and its derivative follows
+    it; elsewhere the derivative is the implicit one of sum_i w_i r_i / |r_i| = 0.
+    It is undefined where the median is not unique (e.g. all samples on one geodesic).
+
+    Args:
+        R: rotation matrices, shape (..., n, 3, 3); the median is over axis -3.
+        weights: non-negative weights, shape (..., n), default all ones.
+        tol: stopping threshold on the step, radians; default eps^0.8 of the dtype.
+        max_iter: iteration cap (Weiszfeld converges linearly).
+
+    Returns:
+        Rotation matrices, shape (..., 3, 3).
+
+    References:
+        Hartley, Aftab, Trumpf 2011, "L1 rotation averaging using the Weiszfeld
+        algorithm", CVPR (Algorithm 1); Vardi, Zhang 2000, "The multivariate
+        L1-median and associated data depth", PNAS 97(4).
+    """
+    R, w, dtype = _prepare_samples("geodesic_median", R, weights)
+    tol = _default_tol(R) if tol is None else tol
+    return geodesic_median_raw(R, w, tol, max_iter).astype(dtype)
