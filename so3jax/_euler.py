@@ -1,0 +1,239 @@
+r"""Euler angles in all 24 conventions: 12 axis sequences, intrinsic or extrinsic.
+
+``seq`` is three letters from xyz as in scipy: uppercase = intrinsic (rotations about
+the axes of the moving frame), lowercase = extrinsic (about the fixed axes). With the
+counter-clockwise elementary rotations ``rx``, ``ry``, ``rz``:
+
+    intrinsic "ABC":  R = R_A(a0) R_B(a1) R_C(a2)
+    extrinsic "abc":  R = R_c(a2) R_b(a1) R_a(a0)
+
+so intrinsic "ABC" equals extrinsic "cba" with the angles reversed. The seed lecture's
+yaw, pitch, roll R = Ry(yaw) Rx(pitch) Rz(roll) is intrinsic "YXZ".
+
+Matrix -> angles goes through the unit quaternion (branchless Shepperd/Markley) and the
+quaternion method of Bernardes & Viollet, the one scipy uses: one generic algorithm for
+all sequences, ``atan2`` only, with the half-sum and half-difference of the outer
+angles taken from well-conditioned pairs of quaternion entries.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+from jax import Array
+from jax.typing import ArrayLike
+
+from ._numerics import check_shape, compute_dtype, default_atol, eps, float_dtype, prepare
+from ._quat import from_matrix_raw as quat_from_matrix_raw
+
+_PROPER = ("zxz", "xyx", "yzy", "zyz", "xzx", "yxy")
+_TAIT_BRYAN = ("xyz", "yzx", "zxy", "xzy", "zyx", "yxz")
+VALID_SEQS = tuple(s.upper() for s in _PROPER + _TAIT_BRYAN) + _PROPER + _TAIT_BRYAN
+
+# Below this relative size of the vanishing pair of quaternion entries the middle angle
+# is at its singular value to rounding and the locked convention is used. Its effect on
+# the rebuilt rotation is of the same order (a few ulp).
+_LOCK_RTOL_ULPS = 2.0
+
+
+def parse_seq(fn: str, seq: str) -> tuple[tuple[int, int, int], bool]:
+    """Axis indices (x=0, y=1, z=2) and ``extrinsic`` of a sequence, checked at trace time."""
+    if not isinstance(seq, str) or seq not in VALID_SEQS:
+        raise ValueError(
+            f"so3jax.{fn}: seq must be one of {', '.join(VALID_SEQS)} "
+            f"(uppercase intrinsic, lowercase extrinsic), got {seq!r}"
+        )
+    axes = tuple("xyz".index(ch) for ch in seq.lower())
+    return axes, seq.islower()
+
+
+def _elementary(axis: int, angle: Array) -> Array:
+    """Counter-clockwise rotation by ``angle`` about coordinate axis ``axis``, (..., 3, 3)."""
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    one, zero = jnp.ones_like(angle), jnp.zeros_like(angle)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    rows = [[zero, zero, zero] for _ in range(3)]
+    rows[axis][axis] = one
+    rows[i][i], rows[i][j] = c, -s
+    rows[j][i], rows[j][j] = s, c
+    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def to_matrix_raw(angles: Array, axes: tuple[int, int, int], extrinsic: bool) -> Array:
+    mats = [_elementary(ax, angles[..., n]) for n, ax in enumerate(axes)]
+    if extrinsic:
+        mats = mats[::-1]
+    out = jnp.einsum("...ij,...jk->...ik", mats[0], mats[1])
+    return jnp.einsum("...ij,...jk->...ik", out, mats[2])
+
+
+def _permuted_quaternion(q: Array, axes: tuple[int, int, int], extrinsic: bool):
+    """Bernardes & Viollet's (a, b, c, d) of a unit quaternion q = (w, x, y, z).
+
+    For the extrinsic order (i, j, k), the middle angle is 2 atan2(|(c, d)|, |(a, b)|)
+    (minus pi/2 for Tait-Bryan), the half-sum of the outer angles atan2(b, a) and the
+    half-difference atan2(d, c).
+    """
+    i, j, k = axes if extrinsic else axes[::-1]
+    proper = i == k
+    if proper:
+        k = 3 - i - j
+    sign = (i - j) * (j - k) * (k - i) // 2  # parity of the permutation (i, j, k)
+    w, v = q[..., 0], q[..., 1:]
+    if proper:
+        a, b, c, d = w, v[..., i], v[..., j], sign * v[..., k]
+    else:
+        a = w - v[..., j]
+        b = v[..., i] + sign * v[..., k]
+        c = v[..., j] + w
+        d = sign * v[..., k] - v[..., i]
+    return a, b, c, d, proper, sign
+
+
+def _sqrt0(x: Array) -> Array:
+    """sqrt with derivative 0 instead of Inf at 0 (double where); NaN stays NaN."""
+    zero = x == 0.0
+    return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, x)))
+
+
+def _wrap(angle: Array) -> Array:
+    """Map an angle in (-3 pi, 3 pi) to (-pi, pi]."""
+    two_pi = 2.0 * math.pi
+    angle = jnp.where(angle > math.pi, angle - two_pi, angle)
+    return jnp.where(angle <= -math.pi, angle + two_pi, angle)
+
+
+def from_matrix_raw(R: Array, axes: tuple[int, int, int], extrinsic: bool) -> Array:
+    q = quat_from_matrix_raw(R)
+    a, b, c, d, proper, sign = _permuted_quaternion(q, axes, extrinsic)
+    ab_sq, cd_sq = a * a + b * b, c * c + d * d
+    rtol_sq = (_LOCK_RTOL_ULPS * eps(q)) ** 2
+    total = ab_sq + cd_sq
+    # Written so that NaN compares False and falls through to the generic formula.
+    lock_zero = cd_sq <= rtol_sq * total  # raw middle angle 0: only the sum is defined
+    lock_pi = ab_sq <= rtol_sq * total  # raw middle angle pi: only the difference
+    locked = lock_zero | lock_pi
+
+    # Double where: the atan2 whose arguments vanish is evaluated at (1, 0) instead.
+    half_sum = jnp.arctan2(jnp.where(lock_pi, 0.0, b), jnp.where(lock_pi, 1.0, a))
+    half_diff = jnp.arctan2(jnp.where(lock_zero, 0.0, d), jnp.where(lock_zero, 1.0, c))
+    middle = 2.0 * jnp.arctan2(_sqrt0(cd_sq), _sqrt0(ab_sq))
+
+    # At gimbal lock the third output angle is 0 and the first carries the whole
+    # determined combination (scipy's convention).
+    locked_first = jnp.where(lock_zero, 2.0 * half_sum, (-2.0 if extrinsic else 2.0) * half_diff)
+    outer_sign = 1.0 if proper else float(sign)
+    if extrinsic:
+        first = jnp.where(locked, locked_first, half_sum - half_diff)
+        third = jnp.where(locked, 0.0, outer_sign * (half_sum + half_diff))
+    else:
+        first = outer_sign * jnp.where(locked, locked_first, half_sum + half_diff)
+        third = jnp.where(locked, 0.0, half_sum - half_diff)
+    if not proper:
+        middle = middle - 0.5 * math.pi
+    return jnp.stack([_wrap(first), middle, _wrap(third)], axis=-1)
+
+
+def lock_distance_raw(R: Array, axes: tuple[int, int, int], extrinsic: bool) -> Array:
+    """Distance of the middle angle from its nearest singular value, radians."""
+    q = quat_from_matrix_raw(R)
+    a, b, c, d, _, _ = _permuted_quaternion(q, axes, extrinsic)
+    ab_sq, cd_sq = a * a + b * b, c * c + d * d
+    return 2.0 * jnp.arctan2(
+        jnp.sqrt(jnp.minimum(ab_sq, cd_sq)), jnp.sqrt(jnp.maximum(ab_sq, cd_sq))
+    )
+
+
+# ---------------------------------------------------------------------------
+# Public API
+# ---------------------------------------------------------------------------
+
+
+def to_matrix(angles: ArrayLike, seq: str) -> Array:
+    r"""Rotation matrix of Euler angles.
+
+    Intrinsic "ABC": R = R_A(a0) R_B(a1) R_C(a2); extrinsic "abc": R = R_c(a2) R_b(a1)
+    R_a(a0), with the counter-clockwise elementary rotations ``rx``, ``ry``, ``rz``.
+    Example: the yaw, pitch, roll of the seed lecture, R = Ry(yaw) Rx(pitch) Rz(roll),
+    is ``to_matrix(jnp.stack([yaw, pitch, roll], -1), "YXZ")``.
+
+    Args:
+        angles: Euler angles in radians, shape (..., 3), in the order of ``seq``.
+        seq: three letters from xyz, no two consecutive equal; uppercase intrinsic,
+            lowercase extrinsic (as in scipy). Checked at trace time.
+
+    Returns:
+        Rotation matrices, shape (..., 3, 3).
+
+    References:
+        Shuster & Markley 2006, "General formula for extracting the Euler angles",
+        J. Guidance, Control, and Dynamics 29(1).
+    """
+    axes, extrinsic = parse_seq("euler.to_matrix", seq)
+    (angles,), dtype = prepare("euler.to_matrix", ("angles", angles, (3,)))
+    return to_matrix_raw(angles, axes, extrinsic).astype(dtype)
+
+
+def from_matrix(R: ArrayLike, seq: str) -> Array:
+    r"""Euler angles of a rotation matrix, the inverse of ``to_matrix``.
+
+    Via the unit quaternion q = (w, x, y, z) of R: for the extrinsic axis order
+    (i, j, k) (the intrinsic one reversed) Bernardes & Viollet permute q into (a, b, c,
+    d), e.g. (w, q_i, q_j, +-q_k) for proper Euler angles; then
+    a1 = 2 atan2(|(c, d)|, |(a, b)|) (minus pi/2 for Tait-Bryan), and the outer angles
+    are atan2(b, a) -+ atan2(d, c). Only ``atan2``: accurate up to the singularity,
+    where the outer angles individually lose accuracy as eps / distance but the
+    rebuilt rotation stays accurate to a few ulp.
+
+    Ranges (scipy's): a0, a2 in (-pi, pi]; a1 in [-pi/2, pi/2] for Tait-Bryan, [0, pi]
+    for proper Euler angles.
+
+    Gimbal lock (a1 at +-pi/2 for Tait-Bryan, at 0 or pi for proper Euler angles, to
+    within 2 ulp): only a0 + a2 or a0 - a2 is determined. Then a2 = 0 and a0 carries
+    the determined combination, as in scipy (which also warns; nothing warns here, see
+    ``is_gimbal_locked``). Values and gradients are finite there: the undetermined
+    ``atan2`` is evaluated on safe inputs (double where), and the derivative of a1 at
+    its singular value is taken as 0 (a1 has a corner there).
+
+    Args:
+        R: rotation matrices, shape (..., 3, 3).
+        seq: as in ``to_matrix``; checked at trace time.
+
+    Returns:
+        Euler angles in radians, shape (..., 3).
+
+    References:
+        Bernardes & Viollet 2022, "Quaternion to Euler angles conversion: A direct,
+        general and computationally efficient method", PLoS ONE 17(11): e0276302.
+    """
+    axes, extrinsic = parse_seq("euler.from_matrix", seq)
+    (R,), dtype = prepare("euler.from_matrix", ("R", R, (3, 3)))
+    return from_matrix_raw(R, axes, extrinsic).astype(dtype)
+
+
+def is_gimbal_locked(R: ArrayLike, seq: str, atol: float | None = None) -> Array:
+    r"""Whether the middle Euler angle of R is within ``atol`` of its singular value.
+
+    The singular values are +-pi/2 (Tait-Bryan) and 0, pi (proper Euler). The distance
+    is 2 atan2(min(|(a, b)|, |(c, d)|), max(...)) in the notation of ``from_matrix``,
+    accurate to rounding. Near the singularity the first and third angles are
+    individually determined only to about eps / distance. Traceable (a boolean array,
+    usable under jit with ``jnp.where``); NaN gives False.
+
+    Args:
+        R: rotation matrices, shape (..., 3, 3).
+        seq: as in ``to_matrix``; checked at trace time.
+        atol: tolerance in radians; default sqrt(eps) of the dtype (3.5e-4 float32,
+            1.5e-8 float64).
+
+    Returns:
+        Booleans, shape (...).
+    """
+    axes, extrinsic = parse_seq("euler.is_gimbal_locked", seq)
+    R = jnp.asarray(R)
+    check_shape("euler.is_gimbal_locked", "R", R, (3, 3))
+    dtype = float_dtype(R)
+    R = R.astype(compute_dtype(dtype))
+    tol = default_atol(dtype) if atol is None else atol
+    return lock_distance_raw(R, axes, extrinsic) <= tol
