@@ -6,6 +6,7 @@ map back is Gram-Schmidt. The 9D representation's map is ``project`` (SVD).
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
@@ -47,7 +48,7 @@ def from_6d_raw(x: Array) -> Array:
 
     # Fallback direction: the coordinate axis least aligned with b1, made orthogonal.
     k = jnp.argmin(jnp.abs(b1), axis=-1)
-    e_k = (k[..., None] == jnp.arange(3)).astype(x.dtype)
+    e_k = jax.nn.one_hot(k, 3, dtype=x.dtype)
     f = _reject(_reject(e_k, b1), b1)
     f = f / jnp.sqrt(_dot(f, f))  # |f|^2 >= 2/3
     b2 = jnp.where(parallel, f, _normalize(u, u_sq, parallel))

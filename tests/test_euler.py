@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -278,14 +280,17 @@ def test_jacobian_matches_finite_differences():
     R = jnp.asarray(random_rotations(5, seed=14))
     e = jnp.asarray(rng(15).normal(size=(5, 3)))
     h = 1e-6
-    for seq in ["ZYX", "zxz"]:
 
-        def along(t, seq=seq):
+    @functools.partial(jax.jit, static_argnames="seq")  # one compilation per sequence
+    def derivatives(R, e, seq):
+        def along(t):
             return so3.euler.from_matrix(so3.rplus(R, t * e), seq)
 
-        fd = (np.asarray(along(h)) - np.asarray(along(-h))) / (2 * h)
-        fwd = jax.jacfwd(along)(0.0)
-        rev = jax.jacrev(along)(0.0)
+        fd = (along(h) - along(-h)) / (2 * h)
+        return fd, jax.jacfwd(along)(0.0), jax.jacrev(along)(0.0)
+
+    for seq in ["ZYX", "zxz"]:
+        fd, fwd, rev = derivatives(R, e, seq=seq)
         np.testing.assert_allclose(fwd, fd, atol=1e-7, rtol=0, err_msg=seq)
         np.testing.assert_allclose(rev, fwd, atol=1e-12, rtol=0, err_msg=seq)
 
