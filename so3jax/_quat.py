@@ -1,7 +1,20 @@
-"""Quaternion algebra and conversions. Scalar first: q = (w, x, y, z) = w + xi + yj + zk.
+r"""Quaternion algebra and conversions. Scalar first: q = (w, x, y, z) = w + xi + yj + zk.
+
+i^2 = j^2 = k^2 = ijk = -1. A unit quaternion q = (cos(t/2), sin(t/2) n) is the rotation
+by t about n; q and -q are the same rotation (the double cover).
 
 The ``*_raw`` functions work on prepared arrays (checked, cast) and are shared with
 the matrix code; the public functions check and cast, then call them.
+
+Non-unit input. ``to_matrix`` and ``apply`` rotate by q / |q| (the 2 / |q|^2 form), so
+they always return a rotation and never scale; ``to_rotvec``, ``distance`` and
+``slerp`` are blind to the scale of their inputs; ``multiply``, ``conjugate``,
+``inverse``, ``norm``, ``exp`` and ``log`` are the plain algebra.
+
+Speed. ``multiply`` and ``apply`` are written out component by component (one fused,
+memory-bound loop) behind ``lax.optimization_barrier`` on their inputs: without it, XLA
+fuses a chain of such products into one expression and re-evaluates every
+intermediate once per use, so the cost grows as 4^n with the chain length n.
 """
 
 from __future__ import annotations
@@ -14,12 +27,57 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
-from ._coeffs import atan_ratio, cos_half, sinc_half
-from ._numerics import compute_dtype, default_float, prepare
+from ._coeffs import atan_ratio, cos_from_sq, cos_half, sinc, sinc_half
+from ._numerics import broadcast_batch, compute_dtype, default_float, prepare
 
 # ---------------------------------------------------------------------------
 # Raw kernels (no checks)
 # ---------------------------------------------------------------------------
+
+
+def _cross(a: Array, b: Array) -> Array:
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+    return jnp.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+
+
+def _norm(v: Array, axis: int = -1) -> Array:
+    """Euclidean norm with gradient 0 at 0 that keeps NaN (a NaN input gives NaN)."""
+    sq = jnp.sum(v * v, axis=axis)
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), sq)
+
+
+def multiply_raw(p: Array, q: Array) -> Array:
+    """Hamilton product pq = (p0 q0 - p.q, p0 q + q0 p + p x q), broadcast batch axes."""
+    # The barrier keeps a chain of products from being fused into one 4^n expression.
+    p, q = jax.lax.optimization_barrier((p, q))
+    p, q = broadcast_batch((p, 1), (q, 1))
+    pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
+    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return jnp.stack(
+        [
+            pw * qw - px * qx - py * qy - pz * qz,
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+        ],
+        axis=-1,
+    )
+
+
+def conjugate_raw(q: Array) -> Array:
+    return jnp.concatenate([q[..., :1], -q[..., 1:]], axis=-1)
+
+
+def apply_raw(q: Array, v: Array) -> Array:
+    """q v q* / |q|^2 as v + w t + u x t with t = (2 / |q|^2) u x v, q = (w, u)."""
+    q, v = jax.lax.optimization_barrier((q, v))
+    q, v = broadcast_batch((q, 1), (v, 1))
+    w, u = q[..., :1], q[..., 1:]
+    s = 2.0 / (w * w + jnp.sum(u * u, axis=-1, keepdims=True))
+    t = s * _cross(u, v)
+    return v + w * t + _cross(u, t)
 
 
 def to_matrix_raw(q: Array) -> Array:
@@ -65,6 +123,25 @@ def from_matrix_raw(R: Array) -> Array:
     return cand * (sign * jax.lax.rsqrt(jnp.sum(cand * cand, axis=-1, keepdims=True)))
 
 
+def exp_raw(q: Array) -> Array:
+    """e^a (cos|v|, sin|v| v / |v|) for q = (a, v); smooth at v = 0."""
+    v = q[..., 1:]
+    t_sq = jnp.sum(v * v, axis=-1, keepdims=True)
+    scale = jnp.exp(q[..., :1])
+    return jnp.concatenate([scale * cos_from_sq(t_sq), (scale * sinc(t_sq)) * v], axis=-1)
+
+
+def log_raw(q: Array) -> Array:
+    """(ln|q|, atan2(|v|, w) v / |v|); a negative real q gets the vector part (pi, 0, 0)."""
+    w, v = q[..., :1], q[..., 1:]
+    s_sq = jnp.sum(v * v, axis=-1, keepdims=True)
+    negative_real = (s_sq == 0) & (w < 0)
+    ratio = atan_ratio(jnp.where(negative_real, 1.0, s_sq), jnp.where(negative_real, 1.0, w))
+    pi_x = jnp.asarray([math.pi, 0.0, 0.0], dtype=q.dtype)
+    vec = jnp.where(negative_real, jnp.broadcast_to(pi_x, v.shape), ratio * v)
+    return jnp.concatenate([0.5 * jnp.log(w * w + s_sq), vec], axis=-1)
+
+
 def from_rotvec_raw(w: Array) -> Array:
     """exp of the pure quaternion w/2: (cos(t/2), sin(t/2) w / t), t = |w|."""
     theta_sq = jnp.sum(w * w, axis=-1)
@@ -81,19 +158,195 @@ def to_rotvec_raw(q: Array) -> Array:
     return (2.0 * ratio)[..., None] * v
 
 
+def canonicalize_raw(q: Array) -> Array:
+    """q or -q, whichever has its first non-zero component (in w, x, y, z order) positive."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    lead = jnp.where(w != 0, w, jnp.where(x != 0, x, jnp.where(y != 0, y, z)))
+    return jnp.where((lead < 0)[..., None], -q, q)
+
+
+def slerp_raw(q0: Array, q1: Array, t: Array) -> Array:
+    """q0 (q0* q1)^t on the shorter arc, via the half-angle ratio atan2(s, c) / s."""
+    q0 = q0 * jax.lax.rsqrt(jnp.sum(q0 * q0, axis=-1, keepdims=True))
+    rel = multiply_raw(conjugate_raw(q0), q1)
+    rel = jnp.where(rel[..., :1] < 0, -rel, rel)  # shorter arc: c = cos(half angle) >= 0
+    c, v = rel[..., 0], rel[..., 1:]
+    s_sq = jnp.sum(v * v, axis=-1)
+    half_ratio = atan_ratio(s_sq, c)  # theta / s, theta = atan2(s, c) in [0, pi/2]
+    half_ratio, s_sq, v, t = broadcast_batch((half_ratio, 0), (s_sq, 0), (v, 1), (t, 0))
+    th = t * half_ratio
+    ang_sq = th * th * s_sq  # (t theta)^2
+    power = jnp.concatenate(
+        [cos_from_sq(ang_sq)[..., None], (th * sinc(ang_sq))[..., None] * v], axis=-1
+    )
+    return multiply_raw(q0, power)
+
+
+def distance_raw(q0: Array, q1: Array) -> Array:
+    """2 atan2(|v|, |c|) with (c, v) = q0* q1."""
+    rel = multiply_raw(conjugate_raw(q0), q1)
+    return 2.0 * jnp.arctan2(_norm(rel[..., 1:]), jnp.abs(rel[..., 0]))
+
+
 def random_raw(key: Array, shape: tuple[int, ...], dtype) -> Array:
     """Shoemake's uniform unit quaternions, canonical sign not enforced."""
     u = jax.random.uniform(key, (*shape, 3), dtype=compute_dtype(dtype))
     u1, u2, u3 = u[..., 0], 2.0 * math.pi * u[..., 1], 2.0 * math.pi * u[..., 2]
     a, b = jnp.sqrt(1.0 - u1), jnp.sqrt(u1)
-    return jnp.stack(
-        [a * jnp.cos(u2), a * jnp.sin(u2), b * jnp.cos(u3), b * jnp.sin(u3)], axis=-1
-    )
+    return jnp.stack([a * jnp.cos(u2), a * jnp.sin(u2), b * jnp.cos(u3), b * jnp.sin(u3)], axis=-1)
 
 
 # ---------------------------------------------------------------------------
 # Public functions
 # ---------------------------------------------------------------------------
+
+
+def identity(shape: Sequence[int] = (), dtype=None) -> Array:
+    """The identity quaternion (1, 0, 0, 0), shape (*shape, 4).
+
+    Args:
+        shape: batch shape.
+        dtype: floating dtype (default: JAX's default float).
+
+    Returns:
+        Quaternions, shape (*shape, 4).
+    """
+    dtype = jnp.dtype(dtype) if dtype is not None else default_float()
+    one = jnp.asarray([1.0, 0.0, 0.0, 0.0], dtype=dtype)
+    return jnp.broadcast_to(one, (*tuple(shape), 4))
+
+
+def multiply(p: ArrayLike, q: ArrayLike) -> Array:
+    r"""Hamilton product.
+
+    pq = (p0 q0 - p.q, p0 q + q0 p + p x q) for p = (p0, p), q = (q0, q), from
+    i^2 = j^2 = k^2 = ijk = -1 (ij = k, jk = i, ki = j, ji = -k). Associative, not
+    commutative, |pq| = |p| |q|; for unit quaternions R(pq) = R(p) R(q).
+
+    Args:
+        p, q: quaternions (w, x, y, z), shapes (..., 4) that broadcast.
+
+    Returns:
+        pq, shape (broadcast(...), 4).
+
+    References:
+        Solà 2017, "Quaternion kinematics for the error-state Kalman filter",
+        arXiv:1711.02508, Eq. (12).
+    """
+    (p, q), dtype = prepare("quat.multiply", ("p", p, (4,)), ("q", q, (4,)))
+    return multiply_raw(p, q).astype(dtype)
+
+
+def conjugate(q: ArrayLike) -> Array:
+    r"""Conjugate q* = (w, -v). (pq)* = q* p*; for a unit q it is the inverse rotation.
+
+    Args:
+        q: quaternions (w, x, y, z), shape (..., 4).
+
+    Returns:
+        q*, shape (..., 4).
+    """
+    (q,), dtype = prepare("quat.conjugate", ("q", q, (4,)))
+    return conjugate_raw(q).astype(dtype)
+
+
+def inverse(q: ArrayLike) -> Array:
+    r"""Multiplicative inverse q^-1 = q* / |q|^2, so q q^-1 = q^-1 q = 1.
+
+    Args:
+        q: non-zero quaternions (w, x, y, z), shape (..., 4); zero gives NaN.
+
+    Returns:
+        q^-1, shape (..., 4).
+    """
+    (q,), dtype = prepare("quat.inverse", ("q", q, (4,)))
+    return (conjugate_raw(q) / jnp.sum(q * q, axis=-1, keepdims=True)).astype(dtype)
+
+
+def norm(q: ArrayLike) -> Array:
+    r"""Norm |q| = sqrt(q q*) = sqrt(w^2 + x^2 + y^2 + z^2); its gradient at q = 0 is 0.
+
+    Args:
+        q: quaternions (w, x, y, z), shape (..., 4).
+
+    Returns:
+        |q|, shape (...).
+    """
+    (q,), dtype = prepare("quat.norm", ("q", q, (4,)))
+    return _norm(q).astype(dtype)
+
+
+def normalize(q: ArrayLike) -> Array:
+    r"""Unit quaternion q / |q| (the same rotation). Zero gives NaN.
+
+    Args:
+        q: non-zero quaternions (w, x, y, z), shape (..., 4).
+
+    Returns:
+        q / |q|, shape (..., 4).
+    """
+    (q,), dtype = prepare("quat.normalize", ("q", q, (4,)))
+    return (q * jax.lax.rsqrt(jnp.sum(q * q, axis=-1, keepdims=True))).astype(dtype)
+
+
+def exp(q: ArrayLike) -> Array:
+    r"""Quaternion exponential exp(q) = sum_n q^n / n!.
+
+    exp(a + v) = e^a (cos|v|, sin|v| v / |v|). Smooth at v = 0 (Taylor branch of
+    sin t / t in t^2). exp of the pure quaternion (0, w/2) is ``from_rotvec(w)``.
+
+    Args:
+        q: quaternions (a, v), shape (..., 4).
+
+    Returns:
+        exp(q), shape (..., 4).
+
+    References:
+        Solà 2017, arXiv:1711.02508, Eq. (46)-(47).
+    """
+    (q,), dtype = prepare("quat.exp", ("q", q, (4,)))
+    return exp_raw(q).astype(dtype)
+
+
+def log(q: ArrayLike) -> Array:
+    r"""Principal quaternion logarithm, the inverse of ``exp`` with |vector part| in [0, pi].
+
+    log(q) = (ln|q|, atan2(|v|, w) v / |v|) for q = (w, v) != 0, computed without
+    dividing by |v| (accurate at and near v = 0). For a negative real q (v = 0, w < 0)
+    the axis is undefined; the result is (ln|w|, pi, 0, 0). log(0) has scalar part -inf.
+
+    Args:
+        q: non-zero quaternions (w, x, y, z), shape (..., 4).
+
+    Returns:
+        log(q), shape (..., 4).
+
+    References:
+        Solà 2017, arXiv:1711.02508, Eq. (52)-(53).
+    """
+    (q,), dtype = prepare("quat.log", ("q", q, (4,)))
+    return log_raw(q).astype(dtype)
+
+
+def apply(q: ArrayLike, v: ArrayLike) -> Array:
+    r"""Rotate vectors: L_q(v) = q v q* for a unit q, i.e. ``to_matrix(q) @ v``.
+
+    Computed as v + w t + u x t with t = (2 / |q|^2) u x v, q = (w, u): the seed's
+    (q0^2 - |u|^2) v + 2 (u.v) u + 2 q0 (u x v) without forming two Hamilton products.
+    A non-unit q rotates by q / |q| (like ``to_matrix``); lengths are never scaled.
+
+    Args:
+        q: non-zero quaternions (w, x, y, z), shape (..., 4).
+        v: vectors, shape (..., 3); batch axes broadcast with q's.
+
+    Returns:
+        Rotated vectors, shape (broadcast(...), 3).
+
+    References:
+        Solà 2017, arXiv:1711.02508, Eq. (107).
+    """
+    (q, v), dtype = prepare("quat.apply", ("q", q, (4,)), ("v", v, (3,)))
+    return apply_raw(q, v).astype(dtype)
 
 
 def to_matrix(q: ArrayLike) -> Array:
@@ -120,13 +373,16 @@ def to_matrix(q: ArrayLike) -> Array:
 def from_matrix(R: ArrayLike) -> Array:
     r"""Unit quaternion of a rotation matrix, with w >= 0.
 
-    Branchless Shepperd (1978) / Markley (2008): the four candidates 4 q_k q are
-    formed from sums and differences of the entries, the one with the largest pivot
-    4 q_k^2 (out of 1 + tr R and 1 + 2 R_kk - tr R) is normalised. Exact for
-    180-degree rotations (no division by a vanishing w). For a slightly
-    non-orthogonal R the result is the normalised best candidate: a unit quaternion
-    within O(|R^T R - I|) of the nearest rotation's; use ``so3jax.project`` first if
-    the nearest rotation is what you need.
+    Branchless Shepperd (1978) / Markley (2008): the four candidates 4 q_k q are the
+    columns of the symmetric matrix K = 4 q q^T, formed from sums and differences of
+    the entries of R; the column with the largest pivot 4 q_k^2 (1 + tr R or
+    1 + 2 R_kk - tr R) is normalised (one square root). Exact for 180-degree rotations
+    (no division by a vanishing w).
+
+    Slightly non-orthogonal R = R0 + E: the result is that normalised column, a unit
+    quaternion within about |E| of the quaternion of the nearest rotation (not the
+    optimum of Bar-Itzhack's eigenvector method; use ``so3jax.project`` first if the
+    nearest rotation is what you need).
 
     Args:
         R: rotation matrices, shape (..., 3, 3).
@@ -157,10 +413,11 @@ def from_rotvec(w: ArrayLike) -> Array:
 
 
 def to_rotvec(q: ArrayLike) -> Array:
-    r"""Rotation vector of a quaternion, with norm in [0, pi].
+    r"""Rotation vector of a quaternion, with norm in [0, pi]: 2 vec(log(q / |q|)).
 
     w = 2 atan2(|v|, |q_w|) sign(q_w) v / |v|: the shorter of q and -q, computed
-    with ``atan2`` (accurate at 0 and at pi) and without dividing by |v|.
+    with ``atan2`` (accurate at 0 and at pi) and without dividing by |v|. At exactly
+    pi (q_w = 0) the result is 2 atan2(|v|, 0) v / |v| = pi v / |v|.
 
     Args:
         q: non-zero quaternions (w, x, y, z), shape (..., 4); need not be unit.
@@ -170,6 +427,91 @@ def to_rotvec(q: ArrayLike) -> Array:
     """
     (q,), dtype = prepare("quat.to_rotvec", ("q", q, (4,)))
     return to_rotvec_raw(q).astype(dtype)
+
+
+def canonicalize(q: ArrayLike) -> Array:
+    r"""The representative of {q, -q} with w >= 0.
+
+    When w = 0 the first non-zero of x, y, z is made positive (scipy's
+    ``canonical=True`` rule), so the result is unique for every rotation.
+
+    Args:
+        q: quaternions (w, x, y, z), shape (..., 4).
+
+    Returns:
+        q or -q, shape (..., 4).
+    """
+    (q,), dtype = prepare("quat.canonicalize", ("q", q, (4,)))
+    return canonicalize_raw(q).astype(dtype)
+
+
+def from_xyzw(q: ArrayLike) -> Array:
+    r"""Scalar-last (x, y, z, w) (scipy's default, ROS, Eigen storage) to (w, x, y, z).
+
+    Args:
+        q: quaternions (x, y, z, w), shape (..., 4).
+
+    Returns:
+        Quaternions (w, x, y, z), shape (..., 4).
+    """
+    (q,), dtype = prepare("quat.from_xyzw", ("q", q, (4,)))
+    return jnp.concatenate([q[..., 3:], q[..., :3]], axis=-1).astype(dtype)
+
+
+def to_xyzw(q: ArrayLike) -> Array:
+    r"""(w, x, y, z) to scalar-last (x, y, z, w) (scipy's default, ROS, Eigen storage).
+
+    Args:
+        q: quaternions (w, x, y, z), shape (..., 4).
+
+    Returns:
+        Quaternions (x, y, z, w), shape (..., 4).
+    """
+    (q,), dtype = prepare("quat.to_xyzw", ("q", q, (4,)))
+    return jnp.concatenate([q[..., 1:], q[..., :1]], axis=-1).astype(dtype)
+
+
+def slerp(q0: ArrayLike, q1: ArrayLike, t: ArrayLike) -> Array:
+    r"""Spherical linear interpolation on the shorter arc.
+
+    slerp(q0, q1, t) = q0 (q0* q1)^t with q1 replaced by -q1 when q0.q1 < 0; with
+    (c, v) = q0* q1 (c >= 0), theta = atan2(|v|, c) and
+    (q0* q1)^t = (cos(t theta), sin(t theta) v / |v|). sin(t theta) / |v| is written
+    t (theta / |v|) sinc(t theta), so nearly equal endpoints are no 0/0, antipodal
+    endpoints (the same rotation) give q0, and t outside [0, 1] extrapolates along
+    the same great circle. The inputs are normalised first; the result is a unit
+    quaternion, q0 / |q0| at t = 0 and +-q1 / |q1| at t = 1.
+
+    Args:
+        q0, q1: non-zero quaternions (w, x, y, z), shapes (..., 4).
+        t: interpolation parameters, shape (...); broadcasts with the batch axes.
+
+    Returns:
+        Unit quaternions, shape (broadcast(...), 4).
+
+    References:
+        Shoemake 1985, "Animating rotation with quaternion curves", SIGGRAPH.
+    """
+    (q0, q1, t), dtype = prepare("quat.slerp", ("q0", q0, (4,)), ("q1", q1, (4,)), ("t", t, ()))
+    return slerp_raw(q0, q1, t).astype(dtype)
+
+
+def distance(q0: ArrayLike, q1: ArrayLike) -> Array:
+    r"""Angle of the rotation between two quaternions, in [0, pi].
+
+    theta = 2 atan2(|v|, |c|) with (c, v) = q0* q1: blind to the sign (and scale) of
+    either input, and accurate for tiny angles (no arccos of c near 1). Equals
+    ``so3jax.distance(to_matrix(q0), to_matrix(q1))``. The gradient at q0 = +-q1,
+    where the angle is not differentiable, is 0.
+
+    Args:
+        q0, q1: non-zero quaternions (w, x, y, z), shapes (..., 4) that broadcast.
+
+    Returns:
+        Angles in radians, shape (broadcast(...)).
+    """
+    (q0, q1), dtype = prepare("quat.distance", ("q0", q0, (4,)), ("q1", q1, (4,)))
+    return distance_raw(q0, q1).astype(dtype)
 
 
 def random(key: Array, shape: Sequence[int] = (), dtype=None) -> Array:
@@ -185,6 +527,9 @@ def random(key: Array, shape: Sequence[int] = (), dtype=None) -> Array:
 
     Returns:
         Unit quaternions, shape (*shape, 4).
+
+    References:
+        Shoemake 1992, "Uniform random rotations", Graphics Gems III.
     """
     dtype = jnp.dtype(dtype) if dtype is not None else default_float()
     return random_raw(key, tuple(shape), dtype).astype(dtype)
