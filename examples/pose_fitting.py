@@ -1,0 +1,774 @@
+r"""Pose fitting with the linearised rotation Jacobian inside optimistix.
+
+Two problems, one solver:
+
+- 3D-3D (``fit_rigid``): the (R, t) minimising sum_i w_i rho(|R p_i + t - q_i|^2);
+- camera pose, PnP (``fit_camera_pose``): the (R, t) minimising
+  sum_i w_i rho(|project(R X_i + t) - uv_i|^2), X_cam = R X + t as in the seed lecture,
+  for a pinhole (``pinhole``), BAL's radial camera (``bal_project``) or any
+  differentiable camera model.
+
+The unknown rotation is not a vector, and optimistix updates its unknown ``y`` by plain
+addition, y <- y + step. So the solver works on a tangent increment y = (w, dt) around a
+reference pose (R0, t0): R = exp(w) R0 = lplus(R0, w), t = t0 + dt. The rotation enters
+through a ``jax.custom_jvp`` (``retract`` on matrices, tangent hat(dw) @ R; the solver uses
+its pointwise form ``rotate_points``, tangent apply_jacobian(R, p) dw), so that the
+Jacobian of a residual R p + t - q with respect to w at w = 0 is exactly the seed
+lecture's linearised rotation R(w) v ≈ v + w x v: d(R p)/dw = -[R0 p]x =
+``so3jax.apply_jacobian(R0, p)``, in forward and reverse mode, with no Taylor
+coefficients differentiated and nothing divided by |w|.
+
+Why re-centre: hat(dw) @ R is the derivative of exp(w) R0 only at w = 0. Away from 0
+the true derivative is hat(J_l(w) dw) @ R (J_l the left Jacobian), so after a step of
+size |w| the linearisation optimistix sees is wrong by O(|w|): Gauss-Newton and
+Levenberg-Marquardt lose their fast convergence, and starts near 180 degrees, where
+J_l(w) is nearly singular, fail. After every inner solve the increment is folded into
+the reference, R0 <- exp(w) R0, t0 <- t0 + dt, and a fresh solve starts from w = 0,
+where the Jacobian is exact again. A ``lax.while_loop`` repeats this until the
+re-centring step falls below a tolerance. (The fixed points are right either way:
+the wrong Jacobian differs from the true one by the invertible factor J_l(w), so
+J^T r = 0 at the same points; only the path to them suffers.)
+
+Robust losses rho(s) of the squared residual norm s (Huber, Cauchy, with a scale c)
+enter as a reweighted residual r sqrt(rho(s) / s), whose sum of squares is the robust
+cost sum rho(s); rho(s) / s is smooth at s = 0 through the double-``where`` pattern.
+
+Everything is a pure function: it runs eagerly, under ``jax.jit``, and under
+``jax.vmap`` over a batch of independent problems; leading batch axes of the inputs
+are batched internally. Each problem reports its own success (``throw=False``):
+a problem that does not converge, becomes non-finite, or (camera) ends with points
+behind the camera, is flagged, not crashed.
+
+Run ``python examples/pose_fitting.py`` for the demo: a synthetic batch with noise,
+20% outliers and starts 90 and 179 degrees away; the cameras of a BAL bundle-adjustment
+problem from the gtsam wheel; a printed summary and ``examples/figures/pose_fitting.png``.
+
+References:
+    Solà, Deray, Atchuthan, "A micro Lie theory for state estimation in robotics",
+    arXiv:1812.01537 (2018), Sec. IV (Jacobians on the left/right), Eq. (143)-(146).
+    Agarwal, Snavely, Seitz, Szeliski, "Bundle adjustment in the large", ECCV 2010
+    (the BAL format and camera model).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jax import Array
+from jax.typing import ArrayLike
+
+import so3jax as so3
+
+# ---------------------------------------------------------------------------
+# The retraction and its linearised Jacobian
+# ---------------------------------------------------------------------------
+
+
+@jax.custom_jvp
+def retract(R0: Array, w: Array) -> Array:
+    r"""The rotation exp(w) R0 (``so3jax.lplus``), with the tangent hat(dw) @ R.
+
+    d/dw [exp(w) R0] at w = 0 is exactly hat(dw) R0, so every residual built on
+    ``retract`` has the w-Jacobian ``so3jax.apply_jacobian(R0, p) = -[R0 p]x`` at w = 0.
+    Away from w = 0 the tangent is the left-trivialised one (the true derivative has
+    an extra J_l(w)); the solvers below therefore re-centre to w = 0 between solves.
+
+    Args:
+        R0: reference rotations, shape (..., 3, 3).
+        w: rotation increments in the world frame, radians, shape (..., 3).
+
+    Returns:
+        exp(w) R0, shape (..., 3, 3).
+    """
+    return so3.lplus(R0, w)
+
+
+@retract.defjvp
+def _retract_jvp(primals, tangents):
+    R0, w = primals
+    dR0, dw = tangents
+    R = so3.lplus(R0, w)
+    return R, so3.hat(dw) @ R + so3.exp(w) @ dR0
+
+
+@jax.custom_jvp
+def rotate_points(R0: Array, w: Array, P: Array) -> Array:
+    r"""Points rotated by exp(w) R0, with the tangent apply_jacobian(R, p) dw.
+
+    The same linearisation as ``retract``, attached to the rotated points instead of
+    the matrix: the w-tangent is literally ``so3jax.apply_jacobian(R, p) @ dw``
+    (= dw x R p). Both forward mode (jacfwd, optimistix's default) and reverse mode
+    (jacrev) then give exactly apply_jacobian(R0, p_i) at w = 0, bit for bit; the
+    matrix rule hat(dw) @ R transposes, in reverse mode, into dot products summed in
+    another order (1 ulp off in float32). It also skips a 3x3 matrix tangent.
+
+    Args:
+        R0: reference rotation, shape (3, 3).
+        w: rotation increment, shape (3,).
+        P: points, shape (n, 3).
+
+    Returns:
+        exp(w) R0 p_i, shape (n, 3).
+    """
+    return so3.apply(so3.lplus(R0, w), P)
+
+
+@rotate_points.defjvp
+def _rotate_points_jvp(primals, tangents):
+    R0, w, P = primals
+    dR0, dw, dP = tangents
+    R = so3.lplus(R0, w)
+    RP = so3.apply(R, P)
+    J = so3.apply_jacobian(R, P)
+    tangent = jnp.einsum("nij,j->ni", J, dw) + so3.apply(R, dP)
+    tangent = tangent + so3.apply(so3.compose(so3.exp(w), dR0), P)
+    return RP, tangent
+
+
+def rigid_residuals(w: Array, dt: Array, R0: Array, t0: Array, P: Array, Q: Array) -> Array:
+    r"""3D-3D residuals r_i = exp(w) R0 p_i + t0 + dt - q_i of one problem.
+
+    Their Jacobian at w = 0 is [apply_jacobian(R0, p_i), I] = [-[R0 p_i]x, I].
+
+    Args:
+        w, dt: tangent increments, shape (3,) each.
+        R0, t0: reference pose, shapes (3, 3), (3,).
+        P, Q: corresponding points, shape (n, 3) each.
+
+    Returns:
+        Residual vectors, shape (n, 3).
+    """
+    return rotate_points(R0, w, P) + (t0 + dt)[None, :] - Q
+
+
+def camera_residuals(
+    w: Array,
+    dt: Array,
+    R0: Array,
+    t0: Array,
+    X: Array,
+    uv: Array,
+    project: Callable[[Array, Any], Array],
+    camera: Any,
+) -> Array:
+    r"""Reprojection residuals r_i = project(exp(w) R0 X_i + t0 + dt, camera) - uv_i.
+
+    By the chain rule their w-Jacobian at w = 0 is d project / dP @ apply_jacobian(R0, X_i).
+
+    Args:
+        w, dt: tangent increments, shape (3,) each.
+        R0, t0: reference world-to-camera pose, shapes (3, 3), (3,).
+        X: world points, shape (n, 3).
+        uv: observed image points, shape (n, 2).
+        project: camera model, ``project(P_cam (n, 3), camera) -> (n, 2)``.
+        camera: the camera model's parameters (any pytree).
+
+    Returns:
+        Residual vectors, shape (n, 2).
+    """
+    return project(rotate_points(R0, w, X) + (t0 + dt)[None, :], camera) - uv
+
+
+# ---------------------------------------------------------------------------
+# Camera models
+# ---------------------------------------------------------------------------
+
+
+def pinhole(P: Array, intrinsics: Array | None = None) -> Array:
+    r"""Pinhole camera looking down +z: u = fx x / z + cx, v = fy y / z + cy.
+
+    Args:
+        P: points in the camera frame, shape (..., 3).
+        intrinsics: (fx, fy, cx, cy), shape (4,); None means (1, 1, 0, 0)
+            (normalised image coordinates).
+
+    Returns:
+        Image points, shape (..., 2). Points with z <= 0 give finite or infinite values
+        (no guard): ``fit_camera_pose`` flags them through its cheirality check.
+    """
+    xy = P[..., :2] / P[..., 2:3]
+    if intrinsics is None:
+        return xy
+    f = jnp.broadcast_to(intrinsics[:2], xy.shape)
+    c = jnp.broadcast_to(intrinsics[2:], xy.shape)
+    return xy * f + c
+
+
+def pinhole_in_front(P: Array) -> Array:
+    """Cheirality of ``pinhole``: z > 0. Shape (..., 3) -> (...)."""
+    return P[..., 2] > 0
+
+
+def bal_project(P: Array, camera: Array) -> Array:
+    r"""BAL's camera model (Bundler convention, the camera looks down -z).
+
+    p = -P_xy / P_z, pixel = f (1 + k1 |p|^2 + k2 |p|^4) p.
+
+    Args:
+        P: points in the camera frame, shape (..., 3).
+        camera: (f, k1, k2), shape (3,).
+
+    Returns:
+        Pixel coordinates relative to the image centre, shape (..., 2).
+
+    References:
+        Agarwal et al. 2010, https://grail.cs.washington.edu/projects/bal/
+    """
+    p = -P[..., :2] / P[..., 2:3]
+    r2 = jnp.sum(p * p, axis=-1, keepdims=True)
+    f, k1, k2 = camera[0], camera[1], camera[2]
+    return f * (1 + k1 * r2 + k2 * r2 * r2) * p
+
+
+def bal_in_front(P: Array) -> Array:
+    """Cheirality of ``bal_project``: z < 0. Shape (..., 3) -> (...)."""
+    return P[..., 2] < 0
+
+
+# ---------------------------------------------------------------------------
+# Robust losses
+# ---------------------------------------------------------------------------
+
+ROBUST_LOSSES = (None, "none", "huber", "cauchy")
+
+
+def rho_over_s(s: Array, rho: str | None, scale: float | Array) -> Array:
+    r"""rho(s) / s for the squared residual norm s >= 0; smooth at s = 0.
+
+    none: rho(s) = s. Huber: rho(s) = s for s <= c^2, 2 c sqrt(s) - c^2 beyond.
+    Cauchy: rho(s) = c^2 log(1 + s / c^2); rho/s = log1p(u)/u, u = s/c^2, with a
+    Taylor branch 1 - u/2 + u^2/3 - u^3/4 + u^4/5 below u = eps^(1/4) (double ``where``,
+    so values and derivatives stay finite at s = 0). Same rho as
+    ``scipy.optimize.least_squares(loss=..., f_scale=c)`` up to its factor 1/2.
+
+    Args:
+        s: squared residual norms, shape (...).
+        rho: None/"none", "huber" or "cauchy".
+        scale: c, in the residual's units.
+
+    Returns:
+        rho(s) / s, shape (...), in (0, 1].
+    """
+    if rho is None or rho == "none":
+        return jnp.ones_like(s)
+    c2 = jnp.asarray(scale, s.dtype) ** 2
+    if rho == "huber":
+        inlier = s <= c2
+        s_safe = jnp.where(inlier, c2, s)
+        return jnp.where(inlier, 1.0, 2.0 * jnp.sqrt(c2 / s_safe) - c2 / s_safe)
+    if rho == "cauchy":
+        u = s / c2
+        small = u < float(jnp.finfo(s.dtype).eps) ** 0.25
+        u_safe = jnp.where(small, 1.0, u)
+        taylor = 1.0 - u * (1 / 2 - u * (1 / 3 - u * (1 / 4 - u / 5)))
+        return jnp.where(small, taylor, jnp.log1p(u_safe) / u_safe)
+    raise ValueError(f"rho must be one of {ROBUST_LOSSES}, got {rho!r}")
+
+
+# ---------------------------------------------------------------------------
+# The solver
+# ---------------------------------------------------------------------------
+
+
+class FitInfo(NamedTuple):
+    """Per-problem report of a fit (each field has the problems' batch shape).
+
+    success: converged, finite, and (camera) every weighted point in front of the camera.
+    result: an optimistix ``RESULTS`` item: ``successful``; ``nonlinear_max_steps_reached``
+        (no convergence within ``max_outer`` re-centrings); ``nonfinite``; or
+        ``nonlinear_divergence`` (converged to a pose that fails the cheirality check).
+    steps: Levenberg-Marquardt steps, summed over all inner solves.
+    recentres: number of inner solves (re-centrings).
+    cost: final cost sum_i w_i rho(|r_i|^2).
+    """
+
+    success: Array
+    result: Any
+    steps: Array
+    recentres: Array
+    cost: Array
+
+
+class _TrustRegion(optx.ClassicalTrustRegion):
+    """optimistix's classical trust region with a given initial step size, in y's dtype.
+
+    Two changes to the stock search of ``LevenbergMarquardt``: (1) its initial step size
+    (1 / damping) is a float64 scalar when ``jax_enable_x64`` is on, which breaks float32
+    problems (mismatched linear operator structure): it is cast to y's dtype; (2) it can
+    start from the step size an earlier solve ended with, so that re-centring does not
+    reset the damping (a reset damping may be far too small for residuals in pixels,
+    and every step of a short inner solve is then rejected).
+    """
+
+    initial_step_size: Any = 1.0
+
+    def init(self, y, f_info_struct):
+        state = super().init(y, f_info_struct)
+        dtype = jnp.result_type(*jax.tree_util.tree_leaves(y))
+        step = jnp.asarray(self.initial_step_size).astype(dtype)
+        return eqx.tree_at(lambda s: s.step_size, state, step)
+
+
+def levenberg_marquardt(
+    rtol: float, atol: float, initial_step_size: Any = 1.0
+) -> optx.LevenbergMarquardt:
+    """optimistix ``LevenbergMarquardt`` that works on float32 problems under x64 and
+    starts from a given trust-region step size (1 / damping)."""
+    search = _TrustRegion(initial_step_size=initial_step_size)
+    return eqx.tree_at(lambda s: s.search, optx.LevenbergMarquardt(rtol, atol), search)
+
+
+def default_tol(dtype) -> float:
+    """Re-centring and inner tolerance: 1e-10 in float64, 1e-6 in float32."""
+    return 1e-10 if jnp.dtype(dtype) == jnp.float64 else 1e-6
+
+
+def _fit_one(residual_fn, R0, t0, data, weights, extra_ok, cfg):
+    """Re-centred Levenberg-Marquardt for one problem (vmapped by the callers)."""
+    rho, scale, tol, max_steps, max_outer, polish = cfg
+    dtype = R0.dtype
+    gn = optx.GaussNewton(tol, tol)
+    zero = jnp.zeros(3, dtype)
+
+    def robust(r):
+        s = jnp.sum(r * r, axis=-1)
+        return r * jnp.sqrt(weights * rho_over_s(s, rho, scale))[:, None]
+
+    def fn(y, args):
+        R_ref, t_ref = args
+        return robust(residual_fn(y[0], y[1], R_ref, t_ref, data))
+
+    def recentre(solver, steps, R, t):
+        sol = optx.least_squares(fn, solver, (zero, zero), (R, t), max_steps=steps, throw=False)
+        w, dt = sol.value
+        finite = jnp.all(jnp.isfinite(w)) & jnp.all(jnp.isfinite(dt))
+        # A zero increment only means convergence if the solve terminated by its own
+        # criterion (not: every step rejected until max_steps).
+        small = (
+            (jnp.linalg.norm(w) <= tol)
+            & (jnp.linalg.norm(dt) <= tol * (1 + jnp.linalg.norm(t)))
+            & (sol.result == optx.RESULTS.successful)
+        )
+        R_new = jnp.where(finite, so3.lplus(R, w), R)
+        t_new = jnp.where(finite, t + dt, t)
+        return R_new, t_new, finite, small, sol.stats["num_steps"].astype(jnp.int32), sol
+
+    def cond(carry):
+        k, done = carry[2], carry[4]
+        return (k < max_outer) & ~done
+
+    def body(carry):
+        R, t, k, steps, done, bad, step_size = carry
+        lm = levenberg_marquardt(tol, tol, step_size)
+        R, t, finite, small, n, sol = recentre(lm, max_steps, R, t)
+        step_size = jnp.clip(sol.state.search_state.step_size, 1e-12, 1e12).astype(dtype)
+        return R, t, k + 1, steps + n, small | ~finite, ~finite, step_size
+
+    i0 = jnp.array(0, jnp.int32)
+    init = (R0, t0, i0, i0, jnp.array(False), jnp.array(False), jnp.array(1.0, dtype))
+    R, t, k, steps, done, bad, _ = jax.lax.while_loop(cond, body, init)
+    converged = done & ~bad
+    # Levenberg-Marquardt accepts a step by comparing costs, which float rounding blurs
+    # within ~sqrt(eps) of the minimum. Gauss-Newton steps from w = 0 (exact Jacobian)
+    # need no comparison and take the last digits; applied to converged problems only.
+    # One solve of ``polish`` steps from w = 0 (max_steps counts the first evaluation);
+    # so close to the minimum the Jacobian's O(|w|) error after the first is immaterial.
+    if polish:
+        R_p, t_p, finite, _, _, sol = recentre(gn, polish + 1, R, t)
+        use = converged & finite & (jnp.linalg.norm(sol.value[0]) < 1e-3)
+        R, t = jnp.where(use, R_p, R), jnp.where(use, t_p, t)
+    r = residual_fn(zero, zero, R, t, data)
+    s = jnp.sum(r * r, axis=-1)
+    cost = jnp.sum(weights * s * rho_over_s(s, rho, scale))
+    finite = jnp.isfinite(cost) & ~bad
+    geometric = extra_ok(R, t, data)
+    success = converged & finite & geometric
+    result = optx.RESULTS.where(
+        success,
+        optx.RESULTS.successful,
+        optx.RESULTS.where(
+            ~finite,
+            optx.RESULTS.nonfinite,
+            optx.RESULTS.where(
+                converged,
+                optx.RESULTS.nonlinear_divergence,
+                optx.RESULTS.nonlinear_max_steps_reached,
+            ),
+        ),
+    )
+    return R, t, FitInfo(success, result, steps, k, cost)
+
+
+def _batched(fn, batch: tuple[int, ...], args: tuple, core_ndims: tuple[int, ...]):
+    """Apply a one-problem function over the flattened leading batch axes."""
+    if batch == ():
+        return fn(*args)
+    flat = [
+        jnp.broadcast_to(a, batch + a.shape[a.ndim - k :]).reshape((-1,) + a.shape[a.ndim - k :])
+        for a, k in zip(args, core_ndims, strict=True)
+    ]
+    out = jax.vmap(fn)(*flat)
+    return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), out)
+
+
+def _work_dtype(x: Array):
+    dtype = x.dtype if jnp.issubdtype(x.dtype, jnp.floating) else jnp.zeros((), float).dtype
+    work = jnp.float32 if jnp.dtype(dtype).itemsize < 4 else dtype
+    return dtype, jnp.dtype(work)
+
+
+def _check(fn: str, name: str, x: Array, trailing: tuple[int, ...]) -> None:
+    if x.ndim < len(trailing) or any(
+        want is not None and got != want
+        for got, want in zip(x.shape[x.ndim - len(trailing) :], trailing, strict=True)
+    ):
+        shape = ", ".join("n" if k is None else str(k) for k in trailing)
+        raise ValueError(
+            f"{fn}: expected {name} of shape (..., {shape}), got shape {tuple(x.shape)}"
+        )
+
+
+def fit_rigid(
+    P: ArrayLike,
+    Q: ArrayLike,
+    R0: ArrayLike | None = None,
+    t0: ArrayLike | None = None,
+    *,
+    rho: str | None = None,
+    scale: float = 1.0,
+    weights: ArrayLike | None = None,
+    tol: float | None = None,
+    max_steps: int = 10,
+    max_outer: int = 30,
+    polish: int = 2,
+) -> tuple[Array, Array, FitInfo]:
+    r"""Rigid 3D-3D alignment: argmin over (R, t) of sum_i w_i rho(|R p_i + t - q_i|^2).
+
+    Levenberg-Marquardt (optimistix) over a tangent increment (w, dt) around the current
+    pose, R = exp(w) R0 through ``rotate_points`` (Jacobian at w = 0:
+    [apply_jacobian(R0, p_i), I]), re-centred R0 <- exp(w) R0 after each inner solve
+    until the re-centring step is below ``tol`` (see the module docstring). With
+    rho = None this is the least-squares problem that Kabsch/Umeyama solve in closed
+    form; Huber and Cauchy make it robust to outliers.
+
+    Args:
+        P: source points, shape (..., n, 3).
+        Q: target points, shape (..., n, 3).
+        R0: initial rotation, shape (..., 3, 3); default identity.
+        t0: initial translation, shape (..., 3); default mean(Q) - R0 mean(P)
+            (the optimal translation for R0).
+        rho: robust loss: None/"none", "huber" or "cauchy".
+        scale: the loss's scale c, in the points' units.
+        weights: per-point weights >= 0, shape (..., n); 0 masks a point (padding).
+        tol: re-centring and inner tolerance; default 1e-10 (float64), 1e-6 (float32).
+        max_steps: Levenberg-Marquardt steps per inner solve (few: a short solve keeps
+            the increment, and the Jacobian's error, small).
+        max_outer: maximum number of inner solves (re-centrings).
+        polish: Gauss-Newton steps after convergence, for the last digits (0: none).
+
+    Returns:
+        (R, t, info): rotations (..., 3, 3), translations (..., 3) in the dtype of P
+        (half precision is computed in float32), and a ``FitInfo`` of shape (...).
+    """
+    P, Q = jnp.asarray(P), jnp.asarray(Q)
+    _check("fit_rigid", "P", P, (None, 3))
+    _check("fit_rigid", "Q", Q, (None, 3))
+    out_dtype, dtype = _work_dtype(P)
+    P, Q = P.astype(dtype), Q.astype(dtype)
+    n = P.shape[-2]
+    if Q.shape[-2] != n:
+        raise ValueError(f"fit_rigid: P and Q need the same n, got {P.shape} and {Q.shape}")
+    R0 = so3.identity(dtype=dtype) if R0 is None else jnp.asarray(R0).astype(dtype)
+    _check("fit_rigid", "R0", R0, (3, 3))
+    w_pts = jnp.ones(n, dtype) if weights is None else jnp.asarray(weights).astype(dtype)
+    _check("fit_rigid", "weights", w_pts, (n,))
+    batch = jnp.broadcast_shapes(P.shape[:-2], Q.shape[:-2], R0.shape[:-2], w_pts.shape[:-1])
+    if t0 is None:
+        Pb, Qb, Rb, Wb = (
+            jnp.broadcast_to(P, batch + (n, 3)),
+            jnp.broadcast_to(Q, batch + (n, 3)),
+            jnp.broadcast_to(R0, batch + (3, 3)),
+            jnp.broadcast_to(w_pts, batch + (n,)),
+        )
+        wsum = jnp.maximum(jnp.sum(Wb, axis=-1, keepdims=True), 1e-30)
+        mp = jnp.sum(Wb[..., None] * Pb, axis=-2) / wsum
+        mq = jnp.sum(Wb[..., None] * Qb, axis=-2) / wsum
+        t0 = mq - so3.apply(Rb, mp)
+    t0 = jnp.asarray(t0).astype(dtype)
+    _check("fit_rigid", "t0", t0, (3,))
+    batch = jnp.broadcast_shapes(batch, t0.shape[:-1])
+    tol = default_tol(dtype) if tol is None else tol
+    cfg = (rho, scale, tol, max_steps, max_outer, polish)
+
+    def one(P, Q, R0, t0, w_pts):
+        return _fit_one(
+            rigid_residuals_data, R0, t0, (P, Q), w_pts, lambda R, t, data: jnp.array(True), cfg
+        )
+
+    R, t, info = _batched(one, batch, (P, Q, R0, t0, w_pts), (2, 2, 2, 1, 1))
+    return R.astype(out_dtype), t.astype(out_dtype), info._replace(cost=info.cost.astype(out_dtype))
+
+
+def rigid_residuals_data(w, dt, R0, t0, data):
+    """``rigid_residuals`` with the data (P, Q) packed in a tuple."""
+    return rigid_residuals(w, dt, R0, t0, *data)
+
+
+def fit_camera_pose(
+    X: ArrayLike,
+    uv: ArrayLike,
+    project: Callable[[Array, Any], Array] = pinhole,
+    camera: Any = None,
+    R0: ArrayLike | None = None,
+    t0: ArrayLike | None = None,
+    *,
+    in_front: Callable[[Array], Array] | None = None,
+    rho: str | None = None,
+    scale: float = 1.0,
+    weights: ArrayLike | None = None,
+    tol: float | None = None,
+    max_steps: int = 10,
+    max_outer: int = 30,
+    polish: int = 2,
+) -> tuple[Array, Array, FitInfo]:
+    r"""Camera pose from 2D-3D matches (PnP): argmin sum_i w_i rho(|pi(R X_i + t) - uv_i|^2).
+
+    X_cam = R X + t (world to camera), pi = ``project(., camera)``. Same solver as
+    ``fit_rigid``: Levenberg-Marquardt on (w, dt) with R = exp(w) R0 through
+    ``rotate_points``, re-centred after each inner solve. A problem succeeds only if it
+    converged, its cost is finite, and every point of positive weight ends in front of
+    the camera (``in_front``): a pose that explains the image with the scene behind
+    the camera is reported as a failure, not a success.
+
+    Args:
+        X: world points, shape (..., n, 3).
+        uv: observed image points, shape (..., n, 2).
+        project: camera model ``project(P_cam (n, 3), camera) -> (n, 2)``, any
+            differentiable function; default ``pinhole``.
+        camera: its parameters, shared by the whole batch (for per-problem cameras,
+            ``jax.vmap`` this function). For ``pinhole``: (fx, fy, cx, cy) or None.
+        R0: initial rotation, shape (..., 3, 3); default identity.
+        t0: initial translation, shape (..., 3); default: the heuristic that puts the
+            centroid of X on the optical axis, 3 rms radii of the cloud in front of the
+            camera (+z for ``pinhole``; pass your own t0 for other models).
+        in_front: cheirality test on camera-frame points (..., 3) -> (...); default
+            ``pinhole_in_front`` (z > 0) for ``pinhole``, ``bal_in_front`` for
+            ``bal_project``, none otherwise.
+        rho, scale, weights, tol, max_steps, max_outer, polish: as in ``fit_rigid``; ``scale``
+            is in the units of uv (pixels).
+
+    Returns:
+        (R, t, info): rotations (..., 3, 3), translations (..., 3) in the dtype of X,
+        and a ``FitInfo`` of shape (...).
+    """
+    X, uv = jnp.asarray(X), jnp.asarray(uv)
+    _check("fit_camera_pose", "X", X, (None, 3))
+    _check("fit_camera_pose", "uv", uv, (None, 2))
+    out_dtype, dtype = _work_dtype(X)
+    X, uv = X.astype(dtype), uv.astype(dtype)
+    n = X.shape[-2]
+    if uv.shape[-2] != n:
+        raise ValueError(f"fit_camera_pose: X and uv need the same n, got {X.shape}, {uv.shape}")
+    if camera is not None:
+        camera = jax.tree_util.tree_map(lambda c: jnp.asarray(c).astype(dtype), camera)
+    if in_front is None:
+        in_front = {pinhole: pinhole_in_front, bal_project: bal_in_front}.get(
+            project, lambda P: jnp.ones(P.shape[:-1], bool)
+        )
+    R0 = so3.identity(dtype=dtype) if R0 is None else jnp.asarray(R0).astype(dtype)
+    _check("fit_camera_pose", "R0", R0, (3, 3))
+    w_pts = jnp.ones(n, dtype) if weights is None else jnp.asarray(weights).astype(dtype)
+    _check("fit_camera_pose", "weights", w_pts, (n,))
+    batch = jnp.broadcast_shapes(X.shape[:-2], uv.shape[:-2], R0.shape[:-2], w_pts.shape[:-1])
+    if t0 is None:
+        Xb = jnp.broadcast_to(X, batch + (n, 3))
+        Rb = jnp.broadcast_to(R0, batch + (3, 3))
+        centroid = jnp.mean(Xb, axis=-2)
+        radius = jnp.sqrt(jnp.mean(jnp.sum((Xb - centroid[..., None, :]) ** 2, axis=-1), -1))
+        depth = jnp.stack([jnp.zeros_like(radius), jnp.zeros_like(radius), 3 * radius], -1)
+        t0 = depth - so3.apply(Rb, centroid)
+    t0 = jnp.asarray(t0).astype(dtype)
+    _check("fit_camera_pose", "t0", t0, (3,))
+    batch = jnp.broadcast_shapes(batch, t0.shape[:-1])
+    tol = default_tol(dtype) if tol is None else tol
+    cfg = (rho, scale, tol, max_steps, max_outer, polish)
+
+    def residual_fn(w, dt, R0, t0, data):
+        return camera_residuals(w, dt, R0, t0, data[0], data[1], project, camera)
+
+    def one(X, uv, R0, t0, w_pts):
+        def cheirality(R, t, data):
+            front = in_front(data[0] @ R.T + t[None, :])
+            return jnp.all(front | (w_pts <= 0))
+
+        return _fit_one(residual_fn, R0, t0, (X, uv), w_pts, cheirality, cfg)
+
+    R, t, info = _batched(one, batch, (X, uv, R0, t0, w_pts), (2, 2, 2, 1, 1))
+    return R.astype(out_dtype), t.astype(out_dtype), info._replace(cost=info.cost.astype(out_dtype))
+
+
+# ---------------------------------------------------------------------------
+# Synthetic problems (numpy, float64)
+# ---------------------------------------------------------------------------
+
+
+def random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Haar-uniform rotation matrices (n, 3, 3) from normalised Gaussian quaternions."""
+    q = rng.normal(size=(n, 4))
+    w, x, y, z = (q / np.linalg.norm(q, axis=-1, keepdims=True)).T
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def rotate_about_axis(rng: np.random.Generator, R: np.ndarray, degrees: float) -> np.ndarray:
+    """exp(angle * a) R for random unit axes a: rotations exactly ``degrees`` away from R."""
+    axis = rng.normal(size=R.shape[:-1])
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    K = np.zeros(R.shape)
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -axis[..., 2], axis[..., 1], -axis[..., 0]
+    K = K - np.swapaxes(K, -1, -2)
+    a = np.radians(degrees)
+    return (np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K) @ R
+
+
+def make_rigid_problems(
+    rng: np.random.Generator,
+    batch: int,
+    n: int,
+    noise: float = 0.01,
+    outlier_fraction: float = 0.0,
+) -> dict[str, np.ndarray]:
+    """3D-3D problems: q_i = R p_i + t + N(0, noise^2), a fraction replaced by gross outliers.
+
+    Points p ~ N(0, I); outliers are uniform in [-3, 3]^3 around the true image of the
+    cloud. Returns P, Q (batch, n, 3), R (batch, 3, 3), t (batch, 3), inlier (batch, n).
+    """
+    R = random_rotations(rng, batch)
+    t = rng.normal(size=(batch, 3))
+    P = rng.normal(size=(batch, n, 3))
+    Q = np.einsum("bij,bnj->bni", R, P) + t[:, None, :] + noise * rng.normal(size=(batch, n, 3))
+    inlier = np.ones((batch, n), bool)
+    m = int(round(outlier_fraction * n))
+    if m:
+        for b in range(batch):
+            idx = rng.choice(n, m, replace=False)
+            inlier[b, idx] = False
+            Q[b, idx] = t[b] + rng.uniform(-3, 3, size=(m, 3))
+    return {"P": P, "Q": Q, "R": R, "t": t, "inlier": inlier}
+
+
+def make_pnp_problems(
+    rng: np.random.Generator,
+    batch: int,
+    n: int,
+    noise_px: float = 1.0,
+    intrinsics: tuple[float, float, float, float] = (500.0, 500.0, 320.0, 240.0),
+) -> dict[str, np.ndarray]:
+    """PnP problems: points in a box 2 x 2 x 2 at depth 4 to 6 in front of a pinhole camera.
+
+    Returns world points X (batch, n, 3), pixels uv (batch, n, 2) with N(0, noise_px^2)
+    noise, the world-to-camera pose R (batch, 3, 3), t (batch, 3), and the intrinsics.
+    """
+    R = random_rotations(rng, batch)
+    t = rng.normal(size=(batch, 3))
+    P_cam = rng.uniform([-1, -1, 4], [1, 1, 6], size=(batch, n, 3))
+    X = np.einsum("bji,bnj->bni", R, P_cam - t[:, None, :])
+    K = np.asarray(intrinsics)
+    uv = P_cam[..., :2] / P_cam[..., 2:] * K[:2] + K[2:] + noise_px * rng.normal(size=(batch, n, 2))
+    return {"X": X, "uv": uv, "R": R, "t": t, "intrinsics": K}
+
+
+def start_about_centroid(
+    rng: np.random.Generator, X: np.ndarray, R: np.ndarray, t: np.ndarray, degrees: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """A start rotated ``degrees`` from (R, t) about the cloud's centroid.
+
+    R0 = exp(angle a) R, t0 chosen so that R0 mean(X) + t0 = R mean(X) + t: the cloud
+    stays where it was in the camera frame, only turned.
+    """
+    R0 = rotate_about_axis(rng, R, degrees)
+    c = X.mean(axis=-2)
+    t0 = np.einsum("bij,bj->bi", R, c) + t - np.einsum("bij,bj->bi", R0, c)
+    return R0, t0
+
+
+# ---------------------------------------------------------------------------
+# Real data: the cameras of a BAL bundle-adjustment problem
+# ---------------------------------------------------------------------------
+
+
+def load_bal(path: str) -> dict[str, np.ndarray]:
+    """Read a BAL file (Agarwal et al. 2010).
+
+    Layout: "n_cameras n_points n_observations", then per observation
+    "camera point x y", then 9 numbers per camera (Rodrigues rotation vector,
+    translation, f, k1, k2), then 3 per point.
+
+    Returns:
+        camera_index, point_index (n_obs,), uv (n_obs, 2), rotvec (n_cam, 3),
+        t (n_cam, 3), camera (n_cam, 3) = (f, k1, k2), points (n_pts, 3).
+    """
+    with open(path) as fh:
+        tokens = fh.read().split()
+    n_cam, n_pts, n_obs = (int(x) for x in tokens[:3])
+    values = np.array(tokens[3:], dtype=np.float64)
+    obs = values[: 4 * n_obs].reshape(n_obs, 4)
+    cams = values[4 * n_obs : 4 * n_obs + 9 * n_cam].reshape(n_cam, 9)
+    pts = values[4 * n_obs + 9 * n_cam : 4 * n_obs + 9 * n_cam + 3 * n_pts].reshape(n_pts, 3)
+    return {
+        "camera_index": obs[:, 0].astype(int),
+        "point_index": obs[:, 1].astype(int),
+        "uv": obs[:, 2:],
+        "rotvec": cams[:, :3],
+        "t": cams[:, 3:6],
+        "camera": cams[:, 6:],
+        "points": pts,
+    }
+
+
+def bal_pose_problems(bal: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """One PnP problem per camera, padded to the largest observation count.
+
+    Returns X (n_cam, m, 3), uv (n_cam, m, 2), weights (n_cam, m) (0 = padding),
+    R (n_cam, 3, 3) and t (n_cam, 3) of the file, camera (n_cam, 3).
+    """
+    n_cam = len(bal["rotvec"])
+    counts = np.bincount(bal["camera_index"], minlength=n_cam)
+    m = int(counts.max())
+    X = np.zeros((n_cam, m, 3))
+    uv = np.zeros((n_cam, m, 2))
+    weights = np.zeros((n_cam, m))
+    for c in range(n_cam):
+        idx = np.flatnonzero(bal["camera_index"] == c)
+        # Padding repeats the first observation with weight 0: finite wherever it is.
+        idx = np.concatenate([idx, np.full(m - len(idx), idx[0])])
+        X[c] = bal["points"][bal["point_index"][idx]]
+        uv[c] = bal["uv"][idx]
+        weights[c, : counts[c]] = 1.0
+    R = np.asarray(so3.exp(jnp.asarray(bal["rotvec"])))
+    return {"X": X, "uv": uv, "weights": weights, "R": R, "t": bal["t"], "camera": bal["camera"]}
+
+
+def fit_bal_cameras(
+    problems: dict[str, np.ndarray], R0: np.ndarray, t0: np.ndarray, **kwargs
+) -> tuple[Array, Array, FitInfo]:
+    """Each camera's pose from its observations and the file's points (vmap over cameras,
+    each with its own (f, k1, k2)), with BAL's camera model."""
+
+    def one(X, uv, weights, camera, R0, t0):
+        return fit_camera_pose(X, uv, bal_project, camera, R0, t0, weights=weights, **kwargs)
+
+    p = problems
+    return jax.vmap(one)(p["X"], p["uv"], p["weights"], p["camera"], R0, t0)
