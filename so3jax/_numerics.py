@@ -48,9 +48,7 @@ def check_shape(fn: str, arg: str, x: Array, trailing: Sequence[int]) -> None:
         )
 
 
-def prepare(
-    fn: str, *args: tuple[str, ArrayLike, Sequence[int]]
-) -> tuple[list[Array], np.dtype]:
+def prepare(fn: str, *args: tuple[str, ArrayLike, Sequence[int]]) -> tuple[list[Array], np.dtype]:
     """Check trailing shapes and cast every argument to one compute dtype.
 
     Each argument is given as ``(name, value, trailing_shape)``. Returns the cast
@@ -60,7 +58,10 @@ def prepare(
     arrays = [jnp.asarray(value) for _, value, _ in args]
     for (name, _, trailing), x in zip(args, arrays, strict=True):
         check_shape(fn, name, x, trailing)
-    out_dtype = jnp.result_type(*(float_dtype(x) for x in arrays))
+    # Integer arguments take the floating dtype of the others; weakly typed Python
+    # floats defer to arrays (result_type on the arrays keeps weak types).
+    floats = [x for x in arrays if jnp.issubdtype(x.dtype, jnp.floating)]
+    out_dtype = jnp.result_type(*floats) if floats else default_float()
     work = compute_dtype(out_dtype)
     return [x.astype(work) for x in arrays], out_dtype
 

@@ -80,11 +80,19 @@ def log_raw(R: Array) -> Array:
 
 
 def _jacobian(w: Array, c1: Array, c2: Array) -> Array:
-    """I + c1 [w]x + c2 [w]x^2, with [w]x^2 = w w^T - |w|^2 I."""
-    theta_sq = jnp.sum(w * w, axis=-1)
-    W = hat_raw(w)
-    WW = w[..., :, None] * w[..., None, :] - theta_sq[..., None, None] * jnp.eye(3, dtype=w.dtype)
-    return jnp.eye(3, dtype=w.dtype) + c1[..., None, None] * W + c2[..., None, None] * WW
+    """I + c1 [w]x + c2 [w]x^2, written out with [w]x^2 = w w^T - |w|^2 I."""
+    x, y, z = w[..., 0], w[..., 1], w[..., 2]
+    xx, yy, zz = c2 * x * x, c2 * y * y, c2 * z * z
+    xy, xz, yz = c2 * x * y, c2 * x * z, c2 * y * z
+    ax, ay, az = c1 * x, c1 * y, c1 * z
+    return jnp.stack(
+        [
+            jnp.stack([1.0 - yy - zz, xy - az, xz + ay], axis=-1),
+            jnp.stack([xy + az, 1.0 - xx - zz, yz - ax], axis=-1),
+            jnp.stack([xz - ay, yz + ax, 1.0 - xx - yy], axis=-1),
+        ],
+        axis=-2,
+    )
 
 
 def right_jacobian_raw(w: Array) -> Array:
@@ -359,9 +367,7 @@ def slerp(R1: ArrayLike, R2: ArrayLike, t: ArrayLike) -> Array:
     Returns:
         Rotation matrices, shape (broadcast(...), 3, 3).
     """
-    (R1, R2, t), dtype = prepare(
-        "slerp", ("R1", R1, (3, 3)), ("R2", R2, (3, 3)), ("t", t, ())
-    )
+    (R1, R2, t), dtype = prepare("slerp", ("R1", R1, (3, 3)), ("R2", R2, (3, 3)), ("t", t, ()))
     w = log_raw(matmul_raw(transpose(R1), R2))
     w, t = broadcast_batch((w, 1), (t, 0))
     return matmul_raw(R1, exp_raw(t[..., None] * w)).astype(dtype)
@@ -406,9 +412,7 @@ def from_axis_angle(axis: ArrayLike, angle: ArrayLike) -> Array:
     Returns:
         Rotation matrices, shape (broadcast(...), 3, 3).
     """
-    (axis, angle), dtype = prepare(
-        "from_axis_angle", ("axis", axis, (3,)), ("angle", angle, ())
-    )
+    (axis, angle), dtype = prepare("from_axis_angle", ("axis", axis, (3,)), ("angle", angle, ()))
     norm = safe_norm(axis, keepdims=True)
     unit = axis / jnp.where(norm > 0, norm, 1.0)
     unit, angle = broadcast_batch((unit, 1), (angle, 0))
@@ -459,7 +463,10 @@ def _project_jvp(primals, tangents):
     s = s.at[..., 2].multiply(d)
     V = transpose(Vt)
     X = jnp.einsum("...ji,...jk,...kl->...il", U, dM, V)
-    A = (X - transpose(X)) / (s[..., :, None] + s[..., None, :] + jnp.eye(3, dtype=s.dtype))
+    pair_sums = s[..., :, None] + s[..., None, :]
+    # The diagonal of X - X^T is 0; adding I there avoids 0/0 for rank-deficient M.
+    pair_sums = pair_sums + jnp.broadcast_to(jnp.eye(3, dtype=s.dtype), pair_sums.shape)
+    A = (X - transpose(X)) / pair_sums
     R = jnp.einsum("...ij,...jk->...ik", U, Vt)
     return R, jnp.einsum("...ij,...jk,...kl->...il", U, A, Vt)
 
@@ -503,7 +510,8 @@ def is_rotation(R: ArrayLike, atol: float | None = None) -> Array:
     dtype = float_dtype(R)
     R = R.astype(compute_dtype(dtype))
     tol = default_atol(dtype) if atol is None else atol
-    err = jnp.einsum("...ji,...jk->...ik", R, R) - jnp.eye(3, dtype=R.dtype)
+    gram = jnp.einsum("...ji,...jk->...ik", R, R)
+    err = gram - jnp.broadcast_to(jnp.eye(3, dtype=R.dtype), gram.shape)
     orth = jnp.max(jnp.abs(err), axis=(-2, -1)) <= tol
     det = jnp.linalg.det(R)
     return orth & (jnp.abs(det - 1.0) <= tol)
@@ -528,4 +536,3 @@ def random(key: Array, shape: Sequence[int] = (), dtype=None) -> Array:
     dtype = jnp.dtype(dtype) if dtype is not None else default_float()
     q = random_raw(key, tuple(shape), dtype)
     return to_matrix_raw(q).astype(dtype)
-

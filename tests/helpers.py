@@ -30,12 +30,22 @@ def random_rotations(n: int, seed: int = RNG_SEED) -> np.ndarray:
 def thresholds(dtype) -> list[float]:
     """The Taylor cutoffs of so3jax._coeffs, as angles theta, for this dtype.
 
-    The library switches branch on theta^2; the angles around each cutoff are
-    where a mismatch between the two branches would show.
+    The library switches branch on theta^2; the angles around each cutoff are where a
+    mismatch between the two branches would show. Only the test points come from the
+    library; every expected value comes from an independent oracle.
     """
-    eps = float(np.finfo(dtype).eps)
-    cut_sq = [10 * eps ** (1 / 3), 10 * eps**0.25, 4 * 10 * eps ** (1 / 3)]
-    return [float(np.sqrt(c)) for c in cut_sq]
+    from so3jax import _coeffs as c
+
+    probe = jnp.zeros((), dtype)
+    plain = c._cutoff(probe, c._SINC, c._SINC_DROPPED, cancelling=False)
+    cut_sq = [
+        plain,
+        4 * plain,
+        16 * plain,
+        c._cutoff(probe, c._SIN_REMAINDER, c._SIN_REMAINDER_DROPPED, cancelling=True),
+        c._cutoff(probe, c._JINV, c._JINV_DROPPED, cancelling=True),
+    ]
+    return [float(np.sqrt(x)) for x in cut_sq]
 
 
 def edge_angles(dtype) -> np.ndarray:
@@ -75,11 +85,10 @@ def conjugated_pi_rotations(n: int, seed: int = RNG_SEED) -> np.ndarray:
 
 def rotation_angle_error(R1, R2) -> np.ndarray:
     """Angle of R1^T R2 computed in float64 by scipy (an independent measure)."""
-    R1 = np.asarray(R1, dtype=np.float64)
-    R2 = np.asarray(R2, dtype=np.float64)
+    R1 = np.array(R1, dtype=np.float64)
+    R2 = np.array(R2, dtype=np.float64)
     rel = np.swapaxes(R1, -1, -2) @ R2
     flat = rel.reshape(-1, 3, 3)
-    # Orthonormalise first: scipy refuses nothing, but float32 inputs drift.
     ang = Rotation.from_matrix(flat).magnitude()
     return ang.reshape(rel.shape[:-2])
 
@@ -116,6 +125,11 @@ def check_transforms(fn, *args, atol: float = 1e-12) -> None:
 
 def as_jnp(x, dtype):
     return jnp.asarray(np.asarray(x), dtype=dtype)
+
+
+def as_np64(x) -> np.ndarray:
+    """A writable float64 numpy copy (scipy refuses read-only views of jax arrays)."""
+    return np.array(x, dtype=np.float64)
 
 
 __all__ = ["so3"]
