@@ -97,11 +97,10 @@ def _sqrt0(x: Array) -> Array:
     return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, x)))
 
 
-def _wrap(angle: Array) -> Array:
-    """Map an angle in (-3 pi, 3 pi) to (-pi, pi]."""
-    two_pi = 2.0 * math.pi
-    angle = jnp.where(angle > math.pi, angle - two_pi, angle)
-    return jnp.where(angle <= -math.pi, angle + two_pi, angle)
+def _atan2_pi(y: Array, x: Array) -> Array:
+    """atan2 with the range (-pi, pi]: atan2(-0.0, x < 0) = -pi is moved to pi."""
+    angle = jnp.arctan2(y, x)
+    return jnp.where(angle <= -math.pi, angle + 2.0 * math.pi, angle)
 
 
 def from_matrix_raw(R: Array, axes: tuple[int, int, int], extrinsic: bool) -> Array:
@@ -115,24 +114,39 @@ def from_matrix_raw(R: Array, axes: tuple[int, int, int], extrinsic: bool) -> Ar
     lock_pi = ab_sq <= rtol_sq * total  # raw middle angle pi: only the difference
     locked = lock_zero | lock_pi
 
-    # Double where: the atan2 whose arguments vanish is evaluated at (1, 0) instead.
-    half_sum = jnp.arctan2(jnp.where(lock_pi, 0.0, b), jnp.where(lock_pi, 1.0, a))
-    half_diff = jnp.arctan2(jnp.where(lock_zero, 0.0, d), jnp.where(lock_zero, 1.0, c))
-    middle = 2.0 * jnp.arctan2(_sqrt0(cd_sq), _sqrt0(ab_sq))
-
-    # At gimbal lock the third output angle is 0 and the first carries the whole
-    # determined combination (scipy's convention).
-    locked_first = jnp.where(lock_zero, 2.0 * half_sum, (-2.0 if extrinsic else 2.0) * half_diff)
-    outer_sign = 1.0 if proper else float(sign)
+    # With h_s = atan2(b, a), h_d = atan2(d, c), the outer angles h_s -+ h_d are the
+    # arguments of (a + ib)(c -+ id): one atan2 each, already in (-pi, pi], so no
+    # rounding from adding or wrapping 2 pi. At lock these products vanish and the
+    # first angle is the argument of (a + ib)^2 (2 h_s) or (c + id)^2 (2 h_d).
+    diff_y, diff_x = b * c - a * d, a * c + b * d  # h_s - h_d
+    sum_y, sum_x = b * c + a * d, a * c - b * d  # h_s + h_d
+    locked_y = jnp.where(lock_zero, 2.0 * a * b, (-2.0 if extrinsic else 2.0) * c * d)
+    locked_x = jnp.where(lock_zero, a * a - b * b, c * c - d * d)
     if extrinsic:
-        first = jnp.where(locked, locked_first, half_sum - half_diff)
-        third = jnp.where(locked, 0.0, outer_sign * (half_sum + half_diff))
+        first_y, first_x = diff_y, diff_x
+        third_y, third_x = sum_y, sum_x
     else:
-        first = outer_sign * jnp.where(locked, locked_first, half_sum + half_diff)
-        third = jnp.where(locked, 0.0, half_sum - half_diff)
+        first_y, first_x = sum_y, sum_x
+        third_y, third_x = diff_y, diff_x
+    # Double where: the atan2 whose generic arguments vanish sees a finite pair instead.
+    first_y = jnp.where(locked, locked_y, first_y)
+    first_x = jnp.where(locked, locked_x, first_x)
+    third_y = jnp.where(locked, 0.0, third_y)
+    third_x = jnp.where(locked, 1.0, third_x)
     if not proper:
-        middle = middle - 0.5 * math.pi
-    return jnp.stack([_wrap(first), middle, _wrap(third)], axis=-1)
+        # The Tait-Bryan angle sign(i, j, k) (h_s + h_d) of Bernardes & Viollet.
+        if extrinsic:
+            third_y = sign * third_y
+        else:
+            first_y = sign * first_y
+
+    ab, cd = _sqrt0(ab_sq), _sqrt0(cd_sq)
+    if proper:
+        middle = 2.0 * jnp.arctan2(cd, ab)
+    else:
+        # 2 atan2(|cd|, |ab|) - pi/2, written without the constant pi/2.
+        middle = 2.0 * jnp.arctan2(cd - ab, cd + ab)
+    return jnp.stack([_atan2_pi(first_y, first_x), middle, _atan2_pi(third_y, third_x)], axis=-1)
 
 
 def lock_distance_raw(R: Array, axes: tuple[int, int, int], extrinsic: bool) -> Array:

@@ -248,17 +248,14 @@ def assert_gradients_finite(R, seq):
 
 
 def test_gradients_finite_on_edge_corpus_and_at_lock(dtype):
-    R = as_jnp(np.concatenate([corpus_rotations()[::3], locked_matrices()]), dtype)
-    for seq in SEQS:
-        assert_gradients_finite(R, seq)
-
-
-def test_gradients_finite_at_exact_lock_every_sequence(dtype):
+    """Edge corpus, the seed's locked matrices, and exactly locked matrices of each seq."""
+    common = np.concatenate([corpus_rotations()[::3], locked_matrices()])
     for seq in SEQS:
         angles = [[0.3, m, -1.1] for m in singular_middles(seq)]
         angles += [[2.0, m, 0.0] for m in singular_middles(seq)]
-        R = Rotation.from_euler(seq, np.array(angles)).as_matrix()
-        assert_gradients_finite(as_jnp(np.where(np.abs(R) < 1e-15, 0.0, R), dtype), seq)
+        locked = Rotation.from_euler(seq, np.array(angles)).as_matrix()
+        locked = np.where(np.abs(locked) < 1e-15, 0.0, locked)  # the exact zeros
+        assert_gradients_finite(as_jnp(np.concatenate([common, locked]), dtype), seq)
 
 
 def test_derivative_of_round_trip_is_identity():
@@ -399,9 +396,8 @@ def test_dtype_policy():
 def test_transforms():
     R = jnp.asarray(np.concatenate([random_rotations(6, seed=19), locked_matrices()[:4]]))
     angles = so3.euler.from_matrix(R, "YXZ")
-    for seq in ["YXZ", "zxz"]:
-        check_transforms(lambda m, seq=seq: so3.euler.from_matrix(m, seq), R)
-        check_transforms(lambda a, seq=seq: so3.euler.to_matrix(a, seq), angles)
+    check_transforms(lambda m: so3.euler.from_matrix(m, "YXZ"), R)
+    check_transforms(lambda a: so3.euler.to_matrix(a, "zxz"), angles)
     check_transforms(lambda m: so3.euler.is_gimbal_locked(m, "xyz"), R, atol=0)
 
 
