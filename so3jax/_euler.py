@@ -7,8 +7,8 @@ counter-clockwise elementary rotations ``rx``, ``ry``, ``rz``:
     intrinsic "ABC":  R = R_A(a0) R_B(a1) R_C(a2)
     extrinsic "abc":  R = R_c(a2) R_b(a1) R_a(a0)
 
-so intrinsic "ABC" equals extrinsic "cba" with the angles reversed. The seed lecture's
-yaw, pitch, roll R = Ry(yaw) Rx(pitch) Rz(roll) is intrinsic "YXZ".
+so intrinsic "ABC" equals extrinsic "cba" with the angles reversed. Yaw, pitch, roll
+as in the "3D Rotations" lecture, R = Ry(yaw) Rx(pitch) Rz(roll), is intrinsic "YXZ".
 
 Matrix -> angles goes through the unit quaternion (branchless Shepperd/Markley) and the
 quaternion method of Bernardes & Viollet, the one scipy uses: one generic algorithm for
@@ -169,20 +169,18 @@ def to_matrix(angles: ArrayLike, seq: str) -> Array:
 
     Intrinsic "ABC": R = R_A(a0) R_B(a1) R_C(a2); extrinsic "abc": R = R_c(a2) R_b(a1)
     R_a(a0), with the counter-clockwise elementary rotations ``rx``, ``ry``, ``rz``.
-    Example: the yaw, pitch, roll of the seed lecture, R = Ry(yaw) Rx(pitch) Rz(roll),
-    is ``to_matrix(jnp.stack([yaw, pitch, roll], -1), "YXZ")``.
+    Example: yaw, pitch, roll as in the "3D Rotations" lecture,
+    R = Ry(yaw) Rx(pitch) Rz(roll), is ``to_matrix(jnp.stack([yaw, pitch, roll], -1), "YXZ")``;
+    at pitch = pi/2 only yaw - roll is determined (gimbal lock, see ``from_matrix``).
 
     Args:
         angles: Euler angles in radians, shape (..., 3), in the order of ``seq``.
         seq: three letters from xyz, no two consecutive equal; uppercase intrinsic,
-            lowercase extrinsic (as in scipy). Checked at trace time.
+            lowercase extrinsic (as in scipy). A Python string, checked at trace time
+            (static under jit: ``jax.jit(f, static_argnames="seq")`` or a closure).
 
     Returns:
         Rotation matrices, shape (..., 3, 3).
-
-    References:
-        Shuster & Markley 2006, "General formula for extracting the Euler angles",
-        J. Guidance, Control, and Dynamics 29(1).
     """
     axes, extrinsic = parse_seq("euler.to_matrix", seq)
     (angles,), dtype = prepare("euler.to_matrix", ("angles", angles, (3,)))
@@ -196,15 +194,17 @@ def from_matrix(R: ArrayLike, seq: str) -> Array:
     (i, j, k) (the intrinsic one reversed) Bernardes & Viollet permute q into (a, b, c,
     d), e.g. (w, q_i, q_j, +-q_k) for proper Euler angles; then
     a1 = 2 atan2(|(c, d)|, |(a, b)|) (minus pi/2 for Tait-Bryan), and the outer angles
-    are atan2(b, a) -+ atan2(d, c). Only ``atan2``: accurate up to the singularity,
-    where the outer angles individually lose accuracy as eps / distance but the
-    rebuilt rotation stays accurate to a few ulp.
+    are atan2(b, a) -+ atan2(d, c), each computed as one atan2, the argument of
+    (a + ib)(c -+ id). Only ``atan2``: accurate up to the singularity, where the outer
+    angles individually lose accuracy as eps / distance (the problem's conditioning)
+    but the rebuilt rotation stays accurate to a few ulp.
 
     Ranges (scipy's): a0, a2 in (-pi, pi]; a1 in [-pi/2, pi/2] for Tait-Bryan, [0, pi]
     for proper Euler angles.
 
     Gimbal lock (a1 at +-pi/2 for Tait-Bryan, at 0 or pi for proper Euler angles, to
-    within 2 ulp): only a0 + a2 or a0 - a2 is determined. Then a2 = 0 and a0 carries
+    rounding: |(c, d)| or |(a, b)| below 2 eps |q|, a1 within about 4 eps rad): only
+    a0 + a2 or a0 - a2 is determined. Then a2 = 0 and a0 carries
     the determined combination, as in scipy (which also warns; nothing warns here, see
     ``is_gimbal_locked``). Values and gradients are finite there: the undetermined
     ``atan2`` is evaluated on safe inputs (double where), and the derivative of a1 at
@@ -219,7 +219,9 @@ def from_matrix(R: ArrayLike, seq: str) -> Array:
 
     References:
         Bernardes & Viollet 2022, "Quaternion to Euler angles conversion: A direct,
-        general and computationally efficient method", PLoS ONE 17(11): e0276302.
+        general and computationally efficient method", PLoS ONE 17(11): e0276302;
+        Shuster & Markley 2006, "General formula for extracting the Euler angles",
+        J. Guidance, Control, and Dynamics 29(1).
     """
     axes, extrinsic = parse_seq("euler.from_matrix", seq)
     (R,), dtype = prepare("euler.from_matrix", ("R", R, (3, 3)))

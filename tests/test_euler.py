@@ -166,11 +166,11 @@ def test_composition_of_elementary_rotations(dtype, tol):
 
 
 # ---------------------------------------------------------------------------
-# The seed lecture's example and the gimbal-lock convention
+# The lecture's yaw-pitch-roll example and the gimbal-lock convention
 # ---------------------------------------------------------------------------
 
 
-def seed_lock_matrix(a: np.ndarray, c: np.ndarray) -> np.ndarray:
+def lecture_lock_matrix(a: np.ndarray, c: np.ndarray) -> np.ndarray:
     """The lecture's closed form of Ry(a) Rx(pi/2) Rz(c)."""
     ca, sa = np.cos(a - c), np.sin(a - c)
     zero, one = np.zeros_like(a), np.ones_like(a)
@@ -184,10 +184,10 @@ def seed_lock_matrix(a: np.ndarray, c: np.ndarray) -> np.ndarray:
     )
 
 
-def test_seed_yaw_pitch_roll_example(dtype, tol):
+def test_lecture_yaw_pitch_roll_example(dtype, tol):
     g = rng(8)
     a, c = g.uniform(0, 2 * np.pi, 100), g.uniform(0, 2 * np.pi, 100)
-    M = seed_lock_matrix(a, c)
+    M = lecture_lock_matrix(a, c)
     angles = np.stack([a, np.full_like(a, np.pi / 2), c], -1).astype(dtype)
     got = so3.euler.to_matrix(as_jnp(angles, dtype), "YXZ")
     np.testing.assert_allclose(np.asarray(got, np.float64), M, atol=tol, rtol=0)
@@ -226,7 +226,7 @@ def test_third_angle_zero_at_exact_lock(dtype, tol):
 def locked_matrices() -> np.ndarray:
     g = rng(10)
     a, c = g.uniform(-np.pi, np.pi, 10), g.uniform(-np.pi, np.pi, 10)
-    return seed_lock_matrix(a, c)
+    return lecture_lock_matrix(a, c)
 
 
 def assert_gradients_finite(R, seq):
@@ -248,7 +248,7 @@ def assert_gradients_finite(R, seq):
 
 
 def test_gradients_finite_on_edge_corpus_and_at_lock(dtype):
-    """Edge corpus, the seed's locked matrices, and exactly locked matrices of each seq."""
+    """Edge corpus, the lecture's locked matrices, and exactly locked matrices of each seq."""
     common = np.concatenate([corpus_rotations()[::3], locked_matrices()])
     for seq in SEQS:
         angles = [[0.3, m, -1.1] for m in singular_middles(seq)]
