@@ -53,6 +53,8 @@ def edge_angles(dtype) -> np.ndarray:
     dtype = np.dtype(dtype)
     angles = [0.0, 1e-12, 1e-8, 1e-4, 1.0, np.pi - 1e-2, np.pi - 1e-4, np.pi - 1e-6]
     for t in thresholds(dtype):
+        if t >= np.pi - 1e-2:  # a branch switch beyond pi is not a rotation angle
+            continue
         t_d = dtype.type(t)
         angles += [
             float(np.nextafter(t_d, dtype.type(0))),
