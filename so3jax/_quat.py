@@ -35,10 +35,13 @@ from ._numerics import broadcast_batch, compute_dtype, default_float, prepare
 # ---------------------------------------------------------------------------
 
 
-def _cross(a: Array, b: Array) -> Array:
-    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
-    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
-    return jnp.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+def _parts(x: Array) -> list[Array]:
+    """The components along the last axis, as arrays of the batch shape."""
+    return [x[..., i] for i in range(x.shape[-1])]
+
+
+def _pack(*parts: Array) -> Array:
+    return jnp.stack(parts, axis=-1)
 
 
 def _norm(v: Array, axis: int = -1) -> Array:
@@ -48,22 +51,26 @@ def _norm(v: Array, axis: int = -1) -> Array:
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), sq)
 
 
+# The kernels below work on components (arrays of the batch shape) and stack once at
+# the end: XLA fuses them into one loop, while a reduction over the last axis or a
+# scale read from one entry of a stacked array splits or serialises that loop.
+
+
+def _hamilton(pw, px, py, pz, qw, qx, qy, qz):
+    return (
+        pw * qw - px * qx - py * qy - pz * qz,
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+    )
+
+
 def multiply_raw(p: Array, q: Array) -> Array:
     """Hamilton product pq = (p0 q0 - p.q, p0 q + q0 p + p x q), broadcast batch axes."""
     # The barrier keeps a chain of products from being fused into one 4^n expression.
     p, q = jax.lax.optimization_barrier((p, q))
     p, q = broadcast_batch((p, 1), (q, 1))
-    pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
-    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return jnp.stack(
-        [
-            pw * qw - px * qx - py * qy - pz * qz,
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-        ],
-        axis=-1,
-    )
+    return _pack(*_hamilton(*_parts(p), *_parts(q)))
 
 
 def conjugate_raw(q: Array) -> Array:
@@ -74,15 +81,20 @@ def apply_raw(q: Array, v: Array) -> Array:
     """q v q* / |q|^2 as v + w t + u x t with t = (2 / |q|^2) u x v, q = (w, u)."""
     q, v = jax.lax.optimization_barrier((q, v))
     q, v = broadcast_batch((q, 1), (v, 1))
-    w, u = q[..., :1], q[..., 1:]
-    s = 2.0 / (w * w + jnp.sum(u * u, axis=-1, keepdims=True))
-    t = s * _cross(u, v)
-    return v + w * t + _cross(u, t)
+    w, x, y, z = _parts(q)
+    a, b, c = _parts(v)
+    s = 2.0 / (w * w + x * x + y * y + z * z)
+    tx, ty, tz = s * (y * c - z * b), s * (z * a - x * c), s * (x * b - y * a)
+    return _pack(
+        a + w * tx + (y * tz - z * ty),
+        b + w * ty + (z * tx - x * tz),
+        c + w * tz + (x * ty - y * tx),
+    )
 
 
 def to_matrix_raw(q: Array) -> Array:
     """Rotation matrix of a (not necessarily unit) quaternion, the 2/|q|^2 form."""
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    w, x, y, z = _parts(q)
     s = 2.0 / (w * w + x * x + y * y + z * z)
     xx, yy, zz = s * x * x, s * y * y, s * z * z
     xy, xz, yz = s * x * y, s * x * z, s * y * z
@@ -112,80 +124,96 @@ def from_matrix_raw(R: Array) -> Array:
     t3 = 1.0 - r00 - r11 + r22
     d21, d02, d10 = r21 - r12, r02 - r20, r10 - r01
     s01, s02, s12 = r01 + r10, r02 + r20, r12 + r21
-    c0 = jnp.stack([t0, d21, d02, d10], axis=-1)
-    c1 = jnp.stack([d21, t1, s01, s02], axis=-1)
-    c2 = jnp.stack([d02, s01, t2, s12], axis=-1)
-    c3 = jnp.stack([d10, s02, s12, t3], axis=-1)
-    pivot = jnp.argmax(jnp.stack([t0, t1, t2, t3], axis=-1), axis=-1)[..., None]
-    cand = jnp.where(pivot == 0, c0, jnp.where(pivot == 1, c1, jnp.where(pivot == 2, c2, c3)))
-    # The sign of w is fixed to be >= 0 (sign of the w entry of the candidate).
-    sign = jnp.where(cand[..., :1] < 0, -1.0, 1.0)
-    return cand * (sign * jax.lax.rsqrt(jnp.sum(cand * cand, axis=-1, keepdims=True)))
+    columns = [(t0, d21, d02, d10), (d21, t1, s01, s02), (d02, s01, t2, s12), (d10, s02, s12, t3)]
+    # The largest pivot, by comparisons (elementwise; argmax would split the loop).
+    first, second = t0 >= t1, t2 >= t3
+    pair = jnp.maximum(t0, t1) >= jnp.maximum(t2, t3)
+
+    def pick(k0, k1, k2, k3, f=first, s=second, p=pair):
+        return jnp.where(p, jnp.where(f, k0, k1), jnp.where(s, k2, k3))
+
+    cand = pick(*(_pack(*col) for col in columns), *(b[..., None] for b in (first, second, pair)))
+    norm_sq = pick(*(sum(e * e for e in col) for col in columns))
+    # w >= 0: the sign of the chosen column's w entry.
+    sign = jnp.where(pick(t0, d21, d02, d10) < 0, -1.0, 1.0)
+    return cand * (sign * jax.lax.rsqrt(norm_sq))[..., None]
 
 
 def exp_raw(q: Array) -> Array:
     """e^a (cos|v|, sin|v| v / |v|) for q = (a, v); smooth at v = 0."""
-    v = q[..., 1:]
-    t_sq = jnp.sum(v * v, axis=-1, keepdims=True)
-    scale = jnp.exp(q[..., :1])
-    return jnp.concatenate([scale * cos_from_sq(t_sq), (scale * sinc(t_sq)) * v], axis=-1)
+    a, x, y, z = _parts(q)
+    t_sq = x * x + y * y + z * z
+    scale = jnp.exp(a)
+    k = scale * sinc(t_sq)
+    return _pack(scale * cos_from_sq(t_sq), k * x, k * y, k * z)
 
 
 def log_raw(q: Array) -> Array:
     """(ln|q|, atan2(|v|, w) v / |v|); a negative real q gets the vector part (pi, 0, 0)."""
-    w, v = q[..., :1], q[..., 1:]
-    s_sq = jnp.sum(v * v, axis=-1, keepdims=True)
+    w, x, y, z = _parts(q)
+    s_sq = x * x + y * y + z * z
     negative_real = (s_sq == 0) & (w < 0)
     ratio = atan_ratio(jnp.where(negative_real, 1.0, s_sq), jnp.where(negative_real, 1.0, w))
-    pi_x = jnp.asarray([math.pi, 0.0, 0.0], dtype=q.dtype)
-    vec = jnp.where(negative_real, jnp.broadcast_to(pi_x, v.shape), ratio * v)
-    return jnp.concatenate([0.5 * jnp.log(w * w + s_sq), vec], axis=-1)
+    vx = jnp.where(negative_real, math.pi, ratio * x)
+    return _pack(0.5 * jnp.log(w * w + s_sq), vx, ratio * y, ratio * z)
 
 
 def from_rotvec_raw(w: Array) -> Array:
     """exp of the pure quaternion w/2: (cos(t/2), sin(t/2) w / t), t = |w|."""
-    theta_sq = jnp.sum(w * w, axis=-1)
-    return jnp.concatenate(
-        [cos_half(theta_sq)[..., None], sinc_half(theta_sq)[..., None] * w], axis=-1
-    )
+    x, y, z = _parts(w)
+    theta_sq = x * x + y * y + z * z
+    k = sinc_half(theta_sq)
+    return _pack(cos_half(theta_sq), k * x, k * y, k * z)
 
 
 def to_rotvec_raw(q: Array) -> Array:
     """Rotation vector of a non-zero quaternion, norm in [0, pi] (the shorter of q, -q)."""
-    q = jnp.where(q[..., :1] < 0, -q, q)
-    v = q[..., 1:]
-    ratio = atan_ratio(jnp.sum(v * v, axis=-1), q[..., 0])
-    return (2.0 * ratio)[..., None] * v
+    w, x, y, z = _parts(q)
+    # atan2(|v|, |w|) sign(w) v / |v|: the sign goes into the scalar factor.
+    k = 2.0 * jnp.where(w < 0, -1.0, 1.0) * atan_ratio(x * x + y * y + z * z, jnp.abs(w))
+    return _pack(k * x, k * y, k * z)
 
 
 def canonicalize_raw(q: Array) -> Array:
     """q or -q, whichever has its first non-zero component (in w, x, y, z order) positive."""
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    w, x, y, z = _parts(q)
     lead = jnp.where(w != 0, w, jnp.where(x != 0, x, jnp.where(y != 0, y, z)))
-    return jnp.where((lead < 0)[..., None], -q, q)
+    return q * jnp.where(lead < 0, -1.0, 1.0)[..., None]
+
+
+def _relative(q0: Array, q1: Array) -> tuple[Array, ...]:
+    """Components (c, vx, vy, vz) of q0* q1, batch axes broadcast."""
+    q0, q1 = broadcast_batch((q0, 1), (q1, 1))
+    w0, x0, y0, z0 = _parts(q0)
+    return _hamilton(w0, -x0, -y0, -z0, *_parts(q1))
 
 
 def slerp_raw(q0: Array, q1: Array, t: Array) -> Array:
     """q0 (q0* q1)^t on the shorter arc, via the half-angle ratio atan2(s, c) / s."""
-    q0 = q0 * jax.lax.rsqrt(jnp.sum(q0 * q0, axis=-1, keepdims=True))
-    rel = multiply_raw(conjugate_raw(q0), q1)
-    rel = jnp.where(rel[..., :1] < 0, -rel, rel)  # shorter arc: c = cos(half angle) >= 0
-    c, v = rel[..., 0], rel[..., 1:]
-    s_sq = jnp.sum(v * v, axis=-1)
-    half_ratio = atan_ratio(s_sq, c)  # theta / s, theta = atan2(s, c) in [0, pi/2]
-    half_ratio, s_sq, v, t = broadcast_batch((half_ratio, 0), (s_sq, 0), (v, 1), (t, 0))
-    th = t * half_ratio
+    q0, q1, t = jax.lax.optimization_barrier((q0, q1, t))
+    q0, q1, t = broadcast_batch((q0, 1), (q1, 1), (t, 0))
+    w0, x0, y0, z0 = _parts(q0)
+    n0 = jax.lax.rsqrt(w0 * w0 + x0 * x0 + y0 * y0 + z0 * z0)
+    w0, x0, y0, z0 = n0 * w0, n0 * x0, n0 * y0, n0 * z0
+    c, vx, vy, vz = _hamilton(w0, -x0, -y0, -z0, *_parts(q1))
+    # Shorter arc: c = cos(half angle) >= 0; the sign goes into the scalar factor.
+    sign = jnp.where(c < 0, -1.0, 1.0)
+    s_sq = vx * vx + vy * vy + vz * vz
+    th = t * atan_ratio(s_sq, jnp.abs(c))  # t theta / s, theta = atan2(s, |c|)
     ang_sq = th * th * s_sq  # (t theta)^2
-    power = jnp.concatenate(
-        [cos_from_sq(ang_sq)[..., None], (th * sinc(ang_sq))[..., None] * v], axis=-1
-    )
-    return multiply_raw(q0, power)
+    k = sign * th * sinc(ang_sq)  # sin(t theta) / s
+    pw, px, py, pz = cos_from_sq(ang_sq), k * vx, k * vy, k * vz
+    return _pack(*_hamilton(w0, x0, y0, z0, pw, px, py, pz))
 
 
 def distance_raw(q0: Array, q1: Array) -> Array:
     """2 atan2(|v|, |c|) with (c, v) = q0* q1."""
-    rel = multiply_raw(conjugate_raw(q0), q1)
-    return 2.0 * jnp.arctan2(_norm(rel[..., 1:]), jnp.abs(rel[..., 0]))
+    q0, q1 = jax.lax.optimization_barrier((q0, q1))
+    c, vx, vy, vz = _relative(q0, q1)
+    s_sq = vx * vx + vy * vy + vz * vz
+    positive = s_sq > 0
+    s = jnp.where(positive, jnp.sqrt(jnp.where(positive, s_sq, 1.0)), s_sq)
+    return 2.0 * jnp.arctan2(s, jnp.abs(c))
 
 
 def random_raw(key: Array, shape: tuple[int, ...], dtype) -> Array:

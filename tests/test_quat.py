@@ -678,7 +678,7 @@ def test_jit_vmap(name):
 @pytest.mark.parametrize("batch", BATCH_SHAPES, ids=str)
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_batch_shapes(name, batch):
-    fn, args, cores = CASES[name]
+    fn, args, _ = CASES[name]
     ref = fn(*(jnp.array(a[0]) for a in args))
     # First argument batched, the rest unbatched: explicit broadcasting under "raise".
     first = np.broadcast_to(args[0][0], batch + np.shape(args[0][0]))
@@ -686,7 +686,6 @@ def test_batch_shapes(name, batch):
     got = fn(jnp.array(first), *rest)
     assert got.shape == batch + ref.shape
     np.testing.assert_allclose(np.array(got), np.broadcast_to(ref, got.shape), atol=1e-15)
-    del cores
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
@@ -730,7 +729,7 @@ def test_nan_in_nan_out(name):
     bad = [np.array(a, copy=True) for a in args]
     bad[0][0] = np.nan
     out = np.array(fn(*(jnp.array(a) for a in bad)))
-    assert np.all(np.isnan(out[0])) or np.any(np.isnan(out[0]))
+    assert np.any(np.isnan(out[0]))
     assert np.all(np.isfinite(out[1:]))
 
 
