@@ -50,4 +50,5 @@ from ._mean import (
 
 __version__ = "0.1.0"
 from . import euler as euler
-from ._sixd import from_6d as from_6d, to_6d as to_6d
+from ._sixd import from_6d as from_6d
+from ._sixd import to_6d as to_6d
