@@ -214,6 +214,9 @@ def test_third_angle_zero_at_exact_lock(dtype, tol):
             R = np.where(np.abs(R) < 1e-15, 0.0, R)  # the entries that are exactly 0
             got = np.asarray(so3.euler.from_matrix(as_jnp(R, dtype), seq), np.float64)
             np.testing.assert_array_equal(got[:, 2], 0.0)
+            with pytest.warns(UserWarning, match="Gimbal lock"):
+                want = Rotation.from_matrix(R.astype(dtype).astype(np.float64)).as_euler(seq)
+            assert wrapped(got - want).max() <= 4 * tol, seq  # scipy's convention
             rebuilt = Rotation.from_euler(seq, got).as_matrix()
             assert rotation_angle_error(R, rebuilt).max() <= tol, seq
 
