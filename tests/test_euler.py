@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -277,22 +275,28 @@ def test_derivative_of_round_trip_is_identity():
 
 
 def test_jacobian_matches_finite_differences():
-    R = jnp.asarray(random_rotations(5, seed=14))
-    e = jnp.asarray(rng(15).normal(size=(5, 3)))
+    """jvp and vjp of from_matrix along R hat(e) against central differences on SO(3)."""
+    R = random_rotations(5, seed=14)
+    e = rng(15).normal(size=(5, 3))
     h = 1e-6
-
-    @functools.partial(jax.jit, static_argnames="seq")  # one compilation per sequence
-    def derivatives(R, e, seq):
-        def along(t):
-            return so3.euler.from_matrix(so3.rplus(R, t * e), seq)
-
-        fd = (along(h) - along(-h)) / (2 * h)
-        return fd, jax.jacfwd(along)(0.0), jax.jacrev(along)(0.0)
-
+    rotation = Rotation.from_matrix(R)
+    plus = (rotation * Rotation.from_rotvec(h * e)).as_matrix()
+    minus = (rotation * Rotation.from_rotvec(-h * e)).as_matrix()
+    tangent = R @ np.swapaxes(np.cross(e[:, None, :], np.eye(3)[None]), -1, -2)  # R hat(e)
+    cotangent = jnp.asarray(rng(16).normal(size=(5, 3)))
     for seq in ["ZYX", "zxz"]:
-        fd, fwd, rev = derivatives(R, e, seq=seq)
+
+        def fn(m, seq=seq):
+            return so3.euler.from_matrix(m, seq)
+
+        fd = (np.asarray(fn(plus)) - np.asarray(fn(minus))) / (2 * h)
+        _, fwd = jax.jvp(fn, (jnp.asarray(R),), (jnp.asarray(tangent),))
         np.testing.assert_allclose(fwd, fd, atol=1e-7, rtol=0, err_msg=seq)
-        np.testing.assert_allclose(rev, fwd, atol=1e-12, rtol=0, err_msg=seq)
+        # <c, J t> from reverse mode equals the same from forward mode.
+        (rev,) = jax.vjp(fn, jnp.asarray(R))[1](cotangent)
+        np.testing.assert_allclose(
+            np.sum(np.asarray(rev) * tangent), np.sum(cotangent * fwd), atol=1e-12, rtol=0
+        )
 
 
 # ---------------------------------------------------------------------------
