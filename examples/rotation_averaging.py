@@ -371,6 +371,7 @@ def _kernel_weights(angle: Array, robust: str | None, scale: float, floor: float
 
 
 _weights_jit = jax.jit(_kernel_weights, static_argnames=("robust",))
+_median_jit = jax.jit(so3.geodesic_median)
 _costs_jit = jax.jit(_costs)
 _angles_jit = jax.jit(edge_angles)
 
@@ -468,7 +469,7 @@ def average_rotations(
         the first at the initialisation), ``results`` and ``steps`` (optimistix result
         code, 0 = successful, and Gauss-Newton steps per solve), ``iterations``,
         ``weights`` (the final IRLS weights, (m,)), ``cost`` and ``chordal_cost``
-        (final values).
+        (final values), ``edge_devices`` (ids of the devices holding the edges).
 
     References:
         Martinec and Pajdla 2007, "Robust rotation and translation estimation in
@@ -502,6 +503,9 @@ def average_rotations(
     base_w = jnp.ones((m,), dtype) if weights is None else jnp.asarray(weights).astype(dtype)
     if mesh is not None:
         edges, R_rel, base_w, _ = _pad_and_shard(edges, R_rel, base_w, mesh)
+        info_devices = sorted(d.id for d in R_rel.sharding.device_set)
+    else:
+        info_devices = sorted(d.id for d in R_rel.devices())
     connected = np.zeros(num_nodes, dtype=bool)
     connected[np.asarray(edges[:m]).ravel()] = True
     free = jnp.asarray(np.flatnonzero(connected & (np.arange(num_nodes) != 0)))
@@ -565,6 +569,7 @@ def average_rotations(
         steps=steps,
         iterations=len(results),
         weights=w[:m],
+        edge_devices=info_devices,
         cost=geo,
         chordal_cost=chordal,
     )
@@ -592,7 +597,7 @@ def evaluate(R_est: ArrayLike, R_gt: ArrayLike) -> dict[str, Any]:
     """
     R_est = jnp.asarray(R_est)
     R_gt = jnp.asarray(R_gt).astype(R_est.dtype)
-    G = so3.geodesic_median(_bmm(R_gt, _t(R_est)))
+    G = _median_jit(_bmm(R_gt, _t(R_est)))
     err = np.rad2deg(np.asarray(so3.distance(_bmm(jnp.broadcast_to(G, R_est.shape), R_est), R_gt)))
     return {
         "mean_deg": float(np.mean(err)),

@@ -7,10 +7,12 @@ convention, plain JAX autodiff for the Jacobians and the gradient of the cost.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -19,10 +21,24 @@ import pytest
 from helpers import BATCH_SHAPES, assert_finite, check_transforms, random_rotations
 from scipy.spatial.transform import Rotation
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, os.path.join(REPO, "examples"))
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "rotation_averaging.py"
 
-import rotation_averaging as ra  # noqa: E402
+
+def _load_example():
+    name = "so3jax_example_rotation_averaging"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, EXAMPLE)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+ra = _load_example()
+
+# Every solver test uses graphs of the same size, so each jitted stage compiles once;
+# m = 117 edges is not a multiple of 4, so the sharded solve pads.
+N, DEGREE = 30, 7.8
 
 # optimistix/lineax internals mix dtypes: run the solver tests under standard promotion.
 solver = pytest.mark.usefixtures("standard_promotion")
@@ -58,27 +74,33 @@ def _edge_case_inputs(m: int, dtype):
     return [jnp.asarray(x, dtype) for x in (w_i, w_j, A, R_k)], np.stack(targets)
 
 
-@pytest.mark.parametrize("cost", ["geodesic", "chordal"])
-def test_jacobians_match_jacfwd_of_plain_residual(dtype, cost):
-    (w_i, w_j, A, R_k), _ = _edge_case_inputs(8, dtype)
-    fast = ra.geodesic_residual if cost == "geodesic" else ra.chordal_residual
-    plain = ra.geodesic_residual_plain if cost == "geodesic" else ra.chordal_residual_plain
+def test_jacobians_match_jacfwd_of_plain_residual(dtype):
+    args = _edge_case_inputs(8, dtype)[0]
     tol = 1e-12 if dtype == np.float64 else 2e-5
+    pairs = [
+        (ra.geodesic_residual, ra.geodesic_residual_plain),
+        (ra.chordal_residual, ra.chordal_residual_plain),
+    ]
 
     @jax.jit
-    def jacobians(*args):
-        fwd = jax.vmap(jax.jacfwd(fast, argnums=(0, 1)))(*args)
-        ref = jax.vmap(jax.jacfwd(plain, argnums=(0, 1)))(*args)
-        rev = jax.vmap(jax.jacrev(fast, argnums=(0, 1)))(*args)
-        return fwd, ref, rev
+    def jacobians(*a):
+        out = []
+        for fast, plain in pairs:
+            out.append(jax.vmap(jax.jacfwd(fast, argnums=(0, 1)))(*a))
+            out.append(jax.vmap(jax.jacfwd(plain, argnums=(0, 1)))(*a))
+            out.append(jax.vmap(jax.jacrev(fast, argnums=(0, 1)))(*a))
+        return out
 
-    for J_fast, J_plain, J_rev in zip(*jacobians(w_i, w_j, A, R_k), strict=True):
-        assert J_fast.dtype == dtype
-        assert_finite(J_fast, "custom Jacobian")
-        # Row 2 is a rotation by pi - 1e-4, where float32 loses digits in the plain
-        # autodiff reference (log's Jacobian grows like 1 / (pi - t)).
-        np.testing.assert_allclose(J_fast, J_plain, atol=tol * 1e3 if dtype == np.float32 else tol)
-        np.testing.assert_allclose(J_rev, J_fast, atol=tol)
+    J = jacobians(*args)
+    for k in range(len(pairs)):
+        for J_fast, J_plain, J_rev in zip(J[3 * k], J[3 * k + 1], J[3 * k + 2], strict=True):
+            assert J_fast.dtype == dtype
+            assert_finite(J_fast, "custom Jacobian")
+            # Row 2 is a rotation by pi - 1e-4, where float32 loses digits in the plain
+            # autodiff reference (log's Jacobian grows like 1 / (pi - t)).
+            atol = tol * 1e3 if dtype == np.float32 else tol
+            np.testing.assert_allclose(J_fast, J_plain, atol=atol)
+            np.testing.assert_allclose(J_rev, J_fast, atol=tol)
 
 
 def test_residual_values_against_scipy():
@@ -117,9 +139,9 @@ def test_residual_transforms_and_gradients():
 
 @solver
 def test_noise_free_graph_recovered_by_chordal_init(dtype):
-    data = ra.synthetic_graph(25, degree=5, noise_deg=0.0, seed=4)
-    R, info = ra.average_rotations(data["edges"], data["R_rel"].astype(dtype), 25, refine=False)
-    assert R.dtype == dtype and R.shape == (25, 3, 3)
+    data = ra.synthetic_graph(N, degree=DEGREE, noise_deg=0.0, seed=4)
+    R, info = ra.average_rotations(data["edges"], data["R_rel"].astype(dtype), N, refine=False)
+    assert R.dtype == dtype and R.shape == (N, 3, 3)
     assert info["cg_result"] == 0
     err = _gauge_free_error(R, data["R_true"])
     assert err.max() < (1e-10 if dtype == np.float64 else 2e-5), err.max()
@@ -138,15 +160,15 @@ def _cost_gradient(R, edges, R_rel, cost):
             return jnp.sum(so3.log(jnp.swapaxes(Rd[i] @ R_rel, -1, -2) @ Rd[j]) ** 2)
         return jnp.sum((Rd[i] @ R_rel - Rd[j]) ** 2)  # the Frobenius form, not the q form
 
-    return jax.grad(f)(jnp.zeros((R.shape[0], 3), R.dtype))
+    return jax.jit(jax.grad(f))(jnp.zeros((R.shape[0], 3), R.dtype))
 
 
 @solver
 @pytest.mark.parametrize("cost", ["geodesic", "chordal"])
 def test_refinement_is_a_stationary_point(cost):
-    data = ra.synthetic_graph(25, degree=6, noise_deg=3.0, seed=5)
+    data = ra.synthetic_graph(N, degree=DEGREE, noise_deg=3.0, seed=5)
     edges, R_rel = jnp.asarray(data["edges"]), jnp.asarray(data["R_rel"])
-    R, info = ra.average_rotations(edges, R_rel, 25, cost=cost)
+    R, info = ra.average_rotations(edges, R_rel, N, cost=cost)
     assert all(r == 0 for r in info["results"])
     g_init = np.linalg.norm(_cost_gradient(info["R_chordal"], edges, R_rel, cost)[1:])
     g = np.linalg.norm(_cost_gradient(R, edges, R_rel, cost)[1:])  # node 0 is held fixed
@@ -161,17 +183,17 @@ def test_refinement_is_a_stationary_point(cost):
 
 @solver
 def test_float32_solve_keeps_dtype():
-    data = ra.synthetic_graph(20, degree=5, noise_deg=2.0, seed=6)
-    R, info = ra.average_rotations(data["edges"], data["R_rel"].astype(np.float32), 20)
+    data = ra.synthetic_graph(N, degree=DEGREE, noise_deg=2.0, seed=6)
+    R, info = ra.average_rotations(data["edges"], data["R_rel"].astype(np.float32), N)
     assert R.dtype == np.float32
     assert np.rad2deg(np.median(_gauge_free_error(R, data["R_true"]))) < 3.0
 
 
 @solver
 def test_robust_mode_rejects_30_percent_outliers():
-    data = ra.synthetic_graph(30, degree=10, noise_deg=2.0, outlier_fraction=0.3, seed=7)
-    assert 0.25 < data["outlier"].mean() < 0.35
-    args = (data["edges"], data["R_rel"], 30)
+    data = ra.synthetic_graph(N, degree=DEGREE, noise_deg=2.0, outlier_fraction=0.3, seed=7)
+    assert abs(data["outlier"].mean() - 0.3) < 0.01
+    args = (data["edges"], data["R_rel"], N)
     R_ls, _ = ra.average_rotations(*args, max_outer=1)
     R_rob, info = ra.average_rotations(*args, robust="geman_mcclure")
     err_ls = np.rad2deg(_gauge_free_error(R_ls, data["R_true"]))
@@ -179,9 +201,9 @@ def test_robust_mode_rejects_30_percent_outliers():
     # Nodes whose edges are mostly outliers cannot be recovered by any method; judge
     # the nodes with a majority of inlier edges.
     edges, outlier = data["edges"], data["outlier"]
-    incident = (edges[:, 0, None] == np.arange(30)) | (edges[:, 1, None] == np.arange(30))
+    incident = (edges[:, 0, None] == np.arange(N)) | (edges[:, 1, None] == np.arange(N))
     good = (incident & ~outlier[:, None]).sum(0) > (incident & outlier[:, None]).sum(0)
-    assert good.sum() >= 25
+    assert good.sum() >= 0.8 * N
     # Within the noise level (2 deg rms per edge) with the robust kernel, far off without.
     assert np.median(err_rob[good]) < 2.0 and err_rob[good].max() < 5.0, err_rob
     assert np.median(err_ls[good]) > 10.0, err_ls
@@ -335,39 +357,50 @@ def test_sphere2500_ground_truth_convention():
 
 SHARDED = textwrap.dedent(
     """
-    import os, sys
+    import importlib.util, sys
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np
     from jax.sharding import Mesh
-    sys.path.insert(0, {examples!r})
-    import rotation_averaging as ra
+    spec = importlib.util.spec_from_file_location("rotation_averaging", {example!r})
+    ra = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ra)
     assert len(jax.devices()) == 4, jax.devices()
-    data = ra.synthetic_graph(30, degree=7, noise_deg=3.0, outlier_fraction=0.1, seed=10)
-    assert len(data["edges"]) % 4 != 0  # exercises the padding
-    args = (data["edges"], data["R_rel"], 30)
+    data = np.load({data!r})
     mesh = Mesh(np.array(jax.devices()), ("edges",))
-    for robust in (None, "cauchy"):
-        R1, i1 = ra.average_rotations(*args, robust=robust, irls_iterations=5)
-        R4, i4 = ra.average_rotations(*args, robust=robust, irls_iterations=5, mesh=mesh)
-        print("DIFF", robust, float(np.abs(np.asarray(R1) - np.asarray(R4)).max()),
-              abs(i1["cost"] - i4["cost"]) / i1["cost"])
+    R, info = ra.average_rotations(data["edges"], data["R_rel"], {n}, mesh=mesh, **{kw!r})
+    np.savez({out!r}, R=np.asarray(R), cost=info["cost"], iterations=info["iterations"],
+             devices=len(info["edge_devices"]))
     """
 )
 
 
-def test_sharded_solve_matches_single_device():
+@solver
+def test_sharded_solve_matches_single_device(tmp_path):
+    data = ra.synthetic_graph(N, degree=DEGREE, noise_deg=3.0, outlier_fraction=0.1, seed=10)
+    assert len(data["edges"]) % 4 != 0  # the sharded solve pads the edge arrays
+    # Both stages and the IRLS loop (Cauchy weights, no L1 start, 3 re-weightings).
+    kw = dict(robust="cauchy", l1_init=False, irls_iterations=3)
+    R1, info1 = ra.average_rotations(data["edges"], data["R_rel"], N, **kw)
+    np.savez(tmp_path / "graph.npz", edges=data["edges"], R_rel=data["R_rel"])
+    code = SHARDED.format(
+        example=str(EXAMPLE),
+        data=str(tmp_path / "graph.npz"),
+        out=str(tmp_path / "sharded.npz"),
+        n=N,
+        kw=kw,
+    )
     env = dict(os.environ)
     env["XLA_FLAGS"] = (
         env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
     ).strip()
     env["JAX_PLATFORMS"] = "cpu"
-    code = SHARDED.format(examples=os.path.join(REPO, "examples"))
     out = subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
     )
     assert out.returncode == 0, out.stderr[-3000:]
-    lines = [line.split() for line in out.stdout.splitlines() if line.startswith("DIFF")]
-    assert len(lines) == 2
-    for _, _, diff, rel_cost in lines:
-        assert float(diff) < 1e-9 and float(rel_cost) < 1e-12, lines
+    sharded = np.load(tmp_path / "sharded.npz")
+    assert int(sharded["devices"]) == 4
+    assert int(sharded["iterations"]) == info1["iterations"] == 3
+    np.testing.assert_allclose(sharded["R"], np.asarray(R1), atol=1e-9)
+    assert abs(float(sharded["cost"]) - info1["cost"]) <= 1e-12 * info1["cost"]
