@@ -16,8 +16,8 @@ from jax.typing import ArrayLike
 
 from ._align import check_samples, prepare_weights
 from ._coeffs import jacobian_inverse_coeff
-from ._numerics import broadcast_batch, eps, prepare
-from ._skew import hat_raw
+from ._numerics import broadcast_batch, eps, prepare, safe_norm
+from ._skew import cross, hat_raw
 from ._so3 import _project_raw, exp_raw, log_raw, matmul_raw, transpose
 
 
@@ -52,26 +52,43 @@ def _default_tol(x: Array) -> float:
     return eps(x) ** 0.8
 
 
-def _loop(step, X0: Array, tol: float, max_iter: int) -> Array:
-    """Iterate X <- X exp(step(X)) until every |step| < tol or max_iter steps."""
+def _make_loop(step):
+    """A loop X <- X exp(step(X, R, w)) until every |step| < tol or max_iter steps.
+
+    The loop functions are built once, at import, and everything else travels in the
+    carry: a fresh closure per call would make each eager call trace and compile the
+    loop again.
+    """
 
     def cond(state):
-        _, it, size = state
+        _, it, size, _, _, tol, max_iter = state
         return (it < max_iter) & jnp.any(size >= tol)
 
     def body(state):
-        X, it, _ = state
-        d = step(X)
+        X, it, _, R, w, tol, max_iter = state
+        d = step(X, R, w)
         size = jnp.sqrt(jnp.sum(d * d, axis=-1))
-        return matmul_raw(X, exp_raw(d)), it + 1, size
+        return matmul_raw(X, exp_raw(d)), it + 1, size, R, w, tol, max_iter
 
-    size0 = jnp.full(X0.shape[:-2], jnp.inf, dtype=X0.dtype)
-    X, _, _ = jax.lax.while_loop(cond, body, (X0, jnp.asarray(0), size0))
-    return X
+    def loop(X0: Array, R: Array, w: Array, tol: float, max_iter: int) -> Array:
+        size0 = jnp.full(X0.shape[:-2], jnp.inf, dtype=X0.dtype)
+        state = (X0, jnp.asarray(0), size0, R, w, jnp.asarray(tol, X0.dtype), jnp.asarray(max_iter))
+        return jax.lax.while_loop(cond, body, state)[0]
+
+    return loop
 
 
 def _solve3(M: Array, v: Array) -> Array:
-    return jnp.linalg.solve(M, v[..., None])[..., 0]
+    """M^-1 v for 3x3 M by Cramer's rule (columns c_k): cheap to compile and to batch.
+
+    x_0 = (c_1 x c_2).v / det, x_1 = (c_2 x c_0).v / det, x_2 = (c_0 x c_1).v / det.
+    The matrices solved here (the Gauss-Newton and stationarity Jacobians) are
+    well conditioned wherever the average is unique.
+    """
+    c0, c1, c2 = M[..., :, 0], M[..., :, 1], M[..., :, 2]
+    rows = jnp.stack([cross(c1, c2), cross(c2, c0), cross(c0, c1)], axis=-2)
+    det = jnp.sum(c0 * rows[..., 0, :], axis=-1)
+    return jnp.einsum("...ij,...j->...i", rows, v) / det[..., None]
 
 
 def _implicit_step(X: Array, M: Array, F: Array) -> Array:
@@ -84,21 +101,24 @@ def _implicit_step(X: Array, M: Array, F: Array) -> Array:
     return matmul_raw(X, exp_raw(d - jax.lax.stop_gradient(d)))
 
 
+def _gauss_newton_step(X: Array, R: Array, w: Array) -> Array:
+    # Residuals r_i(d) = log(exp(-d) X^T R_i) ≈ r_i - J_l^-1(r_i) d; the normal
+    # equations use J^T r = r (J_l^-1(r)^T r = r).
+    r = _residuals(X, R)
+    J = _left_jacobian_inverse(r)
+    total = jnp.sum(w, axis=-1)[..., None]
+    N = jnp.einsum("...n,...nki,...nkj->...ij", w, J, J)
+    g = jnp.einsum("...n,...ni->...i", w, r)
+    # Scaled by 1/W so that tol measures an angle, whatever the weights' units.
+    return _solve3(N / total[..., None], g / total)
+
+
+_gauss_newton_loop = _make_loop(_gauss_newton_step)
+
+
 def geodesic_mean_raw(R: Array, w: Array, tol: float, max_iter: int) -> Array:
     R_c, w_c = jax.lax.stop_gradient(R), jax.lax.stop_gradient(w)
-    total = jnp.sum(w_c, axis=-1)[..., None]
-
-    def gauss_newton(X):
-        # Residuals r_i(d) = log(exp(-d) X^T R_i) ≈ r_i - J_l^-1(r_i) d; the normal
-        # equations use J^T r = r (J_l^-1(r)^T r = r).
-        r = _residuals(X, R_c)
-        J = _left_jacobian_inverse(r)
-        N = jnp.einsum("...n,...nki,...nkj->...ij", w_c, J, J)
-        g = jnp.einsum("...n,...ni->...i", w_c, r)
-        # Scaled by 1/W so that tol measures an angle, whatever the weights' units.
-        return _solve3(N / total[..., None], g / total)
-
-    X = _loop(gauss_newton, chordal_mean_raw(R_c, w_c), tol, max_iter)
+    X = _gauss_newton_loop(chordal_mean_raw(R_c, w_c), R_c, w_c, tol, max_iter)
     r = _residuals(X, R)
     F = jnp.einsum("...n,...ni->...i", w, r)
     M = jnp.einsum("...n,...nij->...ij", w_c, _left_jacobian_inverse(jax.lax.stop_gradient(r)))
@@ -116,41 +136,60 @@ def _weiszfeld_parts(X: Array, R: Array, w: Array, near: float):
     return r, u, dist, at_x, w_away
 
 
-def geodesic_median_raw(R: Array, w: Array, tol: float, max_iter: int) -> Array:
-    R_c, w_c = jax.lax.stop_gradient(R), jax.lax.stop_gradient(w)
+def _near(x: Array) -> float:
     # Closer than this to a sample, X is taken to be on it (eps^(2/3): 4e-11 rad
     # in float64, 2e-5 rad in float32, above the rounding of log near the identity).
-    near = eps(R) ** (2.0 / 3.0)
+    return eps(x) ** (2.0 / 3.0)
 
-    def vardi_zhang(X):
-        # Weiszfeld step T among the samples away from X; a sample on X (weight eta)
-        # shrinks it by (1 - eta / |pull|)^+ and stops it where X is the median
-        # (Vardi and Zhang 2000), so there is never a division by a zero distance.
-        _, u, dist, at_x, w_away = _weiszfeld_parts(X, R_c, w_c, near)
-        pull = jnp.einsum("...n,...ni->...i", w_away, u)
-        inv = jnp.sum(w_away / dist, axis=-1)
-        T = pull / jnp.where(inv > 0, inv, 1.0)[..., None]
-        eta = jnp.sum(jnp.where(at_x, w_c, 0.0), axis=-1)
-        pull_norm = jnp.sqrt(jnp.sum(pull * pull, axis=-1))
-        shrink = jnp.maximum(0.0, 1.0 - eta / jnp.where(pull_norm > 0, pull_norm, 1.0))
-        shrink = jnp.where(pull_norm > 0, shrink, 0.0)
-        return shrink[..., None] * T
 
-    X = _loop(vardi_zhang, chordal_mean_raw(R_c, w_c), tol, max_iter)
+def _median_hessian(w_away: Array, u: Array, dist: Array, r: Array) -> Array:
+    """-dF/d(step) for F = sum_i w_i u_i: sum_i w_i (I - u_i u_i^T) J_l^-1(r_i) / |r_i|."""
+    outer = u[..., :, None] * u[..., None, :]
+    P = jnp.broadcast_to(jnp.eye(3, dtype=u.dtype), outer.shape) - outer
+    return jnp.einsum("...n,...nij,...njk->...ik", w_away / dist, P, _left_jacobian_inverse(r))
 
-    r, u, dist, at_x, w_away = _weiszfeld_parts(X, R, w, near)
-    on_sample = jnp.any(at_x, axis=-1)
+
+def _l1_cost(X: Array, R: Array, w: Array) -> Array:
+    r = _residuals(X, R)
+    return jnp.einsum("...n,...n->...", w, safe_norm(r))
+
+
+def _median_step(X: Array, R: Array, w: Array) -> Array:
+    # Weiszfeld step T among the samples away from X; a sample on X (weight eta)
+    # shrinks it by (1 - eta / |pull|)^+ and stops it where X is the median
+    # (Vardi and Zhang 2000), so there is never a division by a zero distance.
+    r, u, dist, at_x, w_away = _weiszfeld_parts(X, R, w, _near(R))
+    pull = jnp.einsum("...n,...ni->...i", w_away, u)
+    inv = jnp.sum(w_away / dist, axis=-1)
+    T = pull / jnp.where(inv > 0, inv, 1.0)[..., None]
+    eta = jnp.sum(jnp.where(at_x, w, 0.0), axis=-1)
+    pull_norm = jnp.sqrt(jnp.sum(pull * pull, axis=-1))
+    shrink = jnp.maximum(0.0, 1.0 - eta / jnp.where(pull_norm > 0, pull_norm, 1.0))
+    T = jnp.where(pull_norm > 0, shrink, 0.0)[..., None] * T
+    # Weiszfeld slows to a crawl when the median is near a sample; the Newton step on
+    # sum w_i u_i = 0 converges quadratically there. It is taken only where it lowers
+    # the cost more than T does (a NaN step never does), so the descent of the
+    # Weiszfeld iteration is kept.
+    newton = _solve3(_median_hessian(w_away, u, dist, r), pull)
+    better = _l1_cost(matmul_raw(X, exp_raw(newton)), R, w) < _l1_cost(
+        matmul_raw(X, exp_raw(T)), R, w
+    )
+    return jnp.where(better[..., None], newton, T)
+
+
+_median_loop = _make_loop(_median_step)
+
+
+def geodesic_median_raw(R: Array, w: Array, tol: float, max_iter: int) -> Array:
+    R_c, w_c = jax.lax.stop_gradient(R), jax.lax.stop_gradient(w)
+    X = _median_loop(chordal_mean_raw(R_c, w_c), R_c, w_c, tol, max_iter)
+
+    r, u, dist, at_x, w_away = _weiszfeld_parts(X, R, w, _near(R))
+    # Zero-weight samples on X do not hold it there.
+    on_sample = jnp.any(at_x & (w > 0), axis=-1)
     # Not on a sample: F = sum w_i u_i = 0, dF/d(step) = sum w_i (I - u u^T) J_l^-1(r_i) / |r_i|.
     F = jnp.einsum("...n,...ni->...i", w_away, u)
-    u_c, r_c, dist_c = (jax.lax.stop_gradient(x) for x in (u, r, dist))
-    outer = u_c[..., :, None] * u_c[..., None, :]
-    P = jnp.broadcast_to(jnp.eye(3, dtype=R.dtype), outer.shape) - outer
-    M = jnp.einsum(
-        "...n,...nij,...njk->...ik",
-        jax.lax.stop_gradient(w_away) / dist_c,
-        P,
-        _left_jacobian_inverse(r_c),
-    )
+    M = _median_hessian(*(jax.lax.stop_gradient(x) for x in (w_away, u, dist, r)))
     M = jnp.where(
         on_sample[..., None, None], jnp.broadcast_to(jnp.eye(3, dtype=M.dtype), M.shape), M
     )

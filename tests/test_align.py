@@ -212,7 +212,11 @@ def test_align_transforms():
     a = a + 0.05 * g.normal(size=a.shape)
     w = g.uniform(size=(4, 10))
     check_transforms(so3.align_vectors_rmsd, a, b, w)
-    check_transforms(lambda a_, b_, w_: so3.umeyama(a_, b_, w_), a, b, w)
+    # umeyama: vmap under jit (an eager vmap compiles every batched primitive alone).
+    eager = so3.umeyama(a, b, w)
+    for other in (jax.jit(so3.umeyama)(a, b, w), jax.jit(jax.vmap(so3.umeyama))(a, b, w)):
+        for x, y in zip(eager, other, strict=True):
+            np.testing.assert_allclose(np.asarray(y), np.asarray(x), atol=1e-12, rtol=0)
 
 
 @pytest.mark.parametrize("batch", BATCH_SHAPES, ids=str)
