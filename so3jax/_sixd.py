@@ -32,8 +32,15 @@ def _normalize(v: Array, v_sq: Array, degenerate: Array) -> Array:
     return v / jnp.sqrt(jnp.where(degenerate, 1.0, v_sq))
 
 
+def _rescale(v: Array) -> Array:
+    """v / max |v_i| (v itself when 0): only directions matter, and squares of the
+    rescaled vector neither overflow nor underflow. NaN propagates through the max."""
+    scale = jnp.max(jnp.abs(v), axis=-1, keepdims=True)
+    return v / jnp.where(scale > 0, scale, 1.0)
+
+
 def from_6d_raw(x: Array) -> Array:
-    a1, a2 = x[..., :3], x[..., 3:]
+    a1, a2 = _rescale(x[..., :3]), _rescale(x[..., 3:])
     e_x = jnp.zeros_like(a1).at[..., 0].set(1.0)
 
     a1_sq = _dot(a1, a1)
@@ -64,10 +71,12 @@ def from_6d(x: ArrayLike) -> Array:
     and a2 are linearly independent; ``to_6d(from_6d(x))`` is x with a1 normalised
     and a2 orthonormalised against it.
 
-    Degenerate input never raises and still gives a rotation: a1 = 0 is taken as
-    e_x; a2 parallel to a1 (|u| <= 16 eps |a2|, a2 = 0 included) gives b2 = the
-    coordinate axis least aligned with b1, made orthogonal to b1 and normalised.
-    Gradients stay finite there (zero along the fallback). NaN in gives NaN out.
+    Any scale works (each vector is first divided by its largest entry, so squares
+    neither overflow nor underflow). Degenerate input never raises and still gives a
+    rotation: a1 = 0 is taken as e_x; a2 parallel to a1 (|u| <= 16 eps |a2|, a2 = 0
+    included) gives b2 = the coordinate axis least aligned with b1 (the first such
+    axis on ties), made orthogonal to b1 and normalised. Gradients stay finite there
+    (zero along the fallback). NaN in gives NaN out.
 
     Args:
         x: 6D representations (first column, then second column), shape (..., 6).

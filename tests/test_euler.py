@@ -17,6 +17,8 @@ from helpers import (
     rng,
     rotation_angle_error,
 )
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 import so3jax as so3
@@ -139,9 +141,30 @@ def test_angle_round_trip(dtype, tol):
     for n, seq in enumerate(SEQS):
         angles = random_angles(seq, 200, seed=200 + n).astype(dtype)
         back = so3.euler.from_matrix(so3.euler.to_matrix(as_jnp(angles, dtype), seq), seq)
-        err = wrapped(np.asarray(back, np.float64) - angles.astype(np.float64))
-        # 1 / sin(0.05) = 20: the conditioning at the edge of the sampled range.
-        assert err.max() <= 20 * tol, seq
+        err = wrapped(np.asarray(back, np.float64) - angles.astype(np.float64)).max(axis=-1)
+        # The outer angles are conditioned as 1 / sin(distance to the singularity).
+        dist = lock_distance(seq, angles[:, 1].astype(np.float64))
+        assert (err * np.sin(dist)).max() <= tol, seq
+        assert err.max() <= 20 * tol, seq  # 1 / sin(0.05)
+
+
+SPECIAL = [0.0, -0.0, 1e-300, 1e-12, np.pi / 2, -np.pi / 2, np.pi, -np.pi, np.nextafter(np.pi, 0)]
+special_angle = st.one_of(
+    st.sampled_from(SPECIAL), st.floats(-np.pi, np.pi, allow_nan=False, width=64)
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.sampled_from(SEQS), special_angle, special_angle, special_angle)
+def test_round_trip_on_special_values(seq, a0, a1, a2):
+    """Outer angles at +-pi and 0, middle at and next to the singular values."""
+    angles = np.array([a0, a1, a2])
+    R = Rotation.from_euler(seq, angles).as_matrix()
+    got = np.asarray(so3.euler.from_matrix(jnp.asarray(R), seq))
+    assert np.all(np.isfinite(got))
+    assert got[0] > -np.pi and got[0] <= np.pi and got[2] > -np.pi and got[2] <= np.pi
+    rebuilt = Rotation.from_euler(seq, got).as_matrix()
+    assert rotation_angle_error(R, rebuilt) <= 1e-13
 
 
 def test_intrinsic_is_reversed_extrinsic(dtype, tol):

@@ -50,16 +50,22 @@ def test_to_6d_is_first_two_columns(dtype):
 
 def test_gram_schmidt_of_random_vectors(dtype, tol):
     x = rng(3).normal(size=(1000, 6)).astype(dtype)
-    x[:10] *= 1e-30 if dtype == np.float64 else 1e-15  # scale does not matter
-    x[10:20] *= 1e30 if dtype == np.float64 else 1e15
+    tiny, huge = (1e-300, 1e300) if dtype == np.float64 else (1e-35, 1e35)
+    x[:10] *= tiny  # scale does not matter, even where squares would under/overflow
+    x[10:20] *= huge
+    x[20:30, :3] *= tiny
+    x[30:40, 3:] *= huge
     R = np.asarray(so3.from_6d(as_jnp(x, dtype)), np.float64)
     assert_rotations(R, 4 * tol)
-    # Conditioning of the reference: 1 / sin of the angle between a1 and a2.
+    # Conditioning of the reference: 1 / sin of the angle between a1 and a2. The
+    # reference sees unit-scale vectors (the map depends on directions only).
     a1, a2 = x[:, :3].astype(np.float64), x[:, 3:].astype(np.float64)
+    a1 = a1 / np.abs(a1).max(axis=-1, keepdims=True)
+    a2 = a2 / np.abs(a2).max(axis=-1, keepdims=True)
     sin = np.linalg.norm(np.cross(a1, a2), axis=-1) / (
         np.linalg.norm(a1, axis=-1) * np.linalg.norm(a2, axis=-1)
     )
-    err = np.abs(R - qr_reference(x)).max(axis=(-2, -1)) * sin
+    err = np.abs(R - qr_reference(np.concatenate([a1, a2], -1))).max(axis=(-2, -1)) * sin
     assert err.max() <= 4 * tol
 
 
