@@ -590,8 +590,8 @@ def test_rotvec_gradients_at_zero_and_pi():
     check_grads(Q.from_rotvec, [a * n for a in angles])
     # to_rotvec at the identity and near 180 degrees on the w > 0 side (at w = 0 exactly
     # the representative with w >= 0 flips, so only finiteness is asked there).
-    check_grads(Q.to_rotvec, [[1.0, 0, 0, 0], [1.0, 1e-9, 0, -1e-9], [0.6, 0.0, 0.8, 0.0]])
-    check_grads(Q.to_rotvec, [np.concatenate([[1e-4], n])], h=1e-7, atol=1e-5)
+    points = [[1.0, 0, 0, 0], [1.0, 1e-9, 0, -1e-9], [0.6, 0.0, 0.8, 0.0], [1e-4, *n]]
+    check_grads(Q.to_rotvec, points, h=1e-7)
     jac = jax.jacrev(Q.to_rotvec)(jnp.asarray(np.concatenate([[0.0], n])))
     assert_finite(jac, "to_rotvec jacobian at pi")
 
@@ -600,14 +600,17 @@ def test_matrix_gradients_at_identity_and_pi():
     n = random_unit_vectors(1, 33)[0]
     near_pi = Rotation.from_rotvec((np.pi - 1e-4) * n).as_matrix()
     check_grads(Q.from_matrix, [np.eye(3), near_pi, random_rotations(1, 34)[0]], h=1e-7)
-    for R in (pi_rotations(1, 33)[0], np.diag([1.0, -1.0, -1.0])):
-        R = jnp.asarray(R)
-        jf, jr = jax.jacfwd(Q.from_matrix)(R), jax.jacrev(Q.from_matrix)(R)
-        assert_finite((jf, jr), "from_matrix jacobian at pi")
-        np.testing.assert_allclose(jf, jr, atol=1e-12)
-    points = [[1.0, 0, 0, 0], [0.0, 1, 0, 0], random_quats(1, 35)[0]]
-    check_grads(Q.to_matrix, points)
-    check_grads(lambda q: Q.apply(q, jnp.asarray([0.3, -1.0, 2.0])), points)
+    at_pi = jnp.asarray(np.stack([pi_rotations(1, 33)[0], np.diag([1.0, -1.0, -1.0])]))
+    jf = jax.jit(jax.vmap(jax.jacfwd(Q.from_matrix)))(at_pi)
+    jr = jax.jit(jax.vmap(jax.jacrev(Q.from_matrix)))(at_pi)
+    assert_finite((jf, jr), "from_matrix jacobian at pi")
+    np.testing.assert_allclose(jf, jr, atol=1e-12)
+    v = jnp.asarray([0.3, -1.0, 2.0])
+
+    def matrix_and_apply(q):
+        return jnp.concatenate([Q.to_matrix(q).reshape(9), Q.apply(q, v)])
+
+    check_grads(matrix_and_apply, [[1.0, 0, 0, 0], [0.0, 1, 0, 0], random_quats(1, 35)[0]])
 
 
 def test_slerp_gradients():
@@ -627,9 +630,12 @@ def test_distance_and_algebra_gradients():
     g = jax.grad(lambda a: Q.distance(a, p))(jnp.asarray(p))
     assert_finite(g, "distance gradient at q0 = q1")
     g = general_quats(2, 39)
-    check_grads(lambda a: Q.multiply(a, jnp.asarray(g[1])), [g[0]])
-    for fn in (Q.inverse, Q.normalize, Q.norm):
-        check_grads(fn, [g[0], g[1]])
+
+    def algebra(a):
+        b = jnp.asarray(g[1])
+        return jnp.concatenate([Q.multiply(a, b), Q.inverse(a), Q.normalize(a), Q.norm(a)[None]])
+
+    check_grads(algebra, [g[0], g[1]])
     assert_finite(jax.grad(Q.norm)(jnp.zeros(4)), "norm gradient at 0")
 
 
