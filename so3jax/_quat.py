@@ -25,7 +25,7 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 from jax import Array
-from jax.typing import ArrayLike
+from jax.typing import ArrayLike, DTypeLike
 
 from ._coeffs import atan_ratio, cos_from_sq, cos_half, sinc, sinc_half
 from ._numerics import broadcast_batch, compute_dtype, default_float, prepare
@@ -216,7 +216,7 @@ def distance_raw(q0: Array, q1: Array) -> Array:
     return 2.0 * jnp.arctan2(s, jnp.abs(c))
 
 
-def random_raw(key: Array, shape: tuple[int, ...], dtype) -> Array:
+def random_raw(key: Array, shape: tuple[int, ...], dtype: DTypeLike) -> Array:
     """Shoemake's uniform unit quaternions, canonical sign not enforced."""
     u = jax.random.uniform(key, (*shape, 3), dtype=compute_dtype(dtype))
     u1, u2, u3 = u[..., 0], 2.0 * math.pi * u[..., 1], 2.0 * math.pi * u[..., 2]
@@ -229,7 +229,7 @@ def random_raw(key: Array, shape: tuple[int, ...], dtype) -> Array:
 # ---------------------------------------------------------------------------
 
 
-def identity(shape: Sequence[int] = (), dtype=None) -> Array:
+def identity(shape: Sequence[int] = (), dtype: DTypeLike | None = None) -> Array:
     """The identity quaternion (1, 0, 0, 0), shape (*shape, 4).
 
     Args:
@@ -542,7 +542,7 @@ def distance(q0: ArrayLike, q1: ArrayLike) -> Array:
     return distance_raw(q0, q1).astype(dtype)
 
 
-def random(key: Array, shape: Sequence[int] = (), dtype=None) -> Array:
+def random(key: Array, shape: Sequence[int] = (), dtype: DTypeLike | None = None) -> Array:
     r"""Haar-uniform random unit quaternions (Shoemake 1992), reproducible from ``key``.
 
     q = (sqrt(1 - u1) cos(2 pi u2), sqrt(1 - u1) sin(2 pi u2),

@@ -639,6 +639,25 @@ def test_distance_and_algebra_gradients():
     assert_finite(jax.grad(Q.norm)(jnp.zeros(4)), "norm gradient at 0")
 
 
+def test_second_derivatives_finite_at_singular_points():
+    n = random_unit_vectors(1, 46)[0]
+    q0 = random_quats(1, 47)[0]
+    cases = [
+        (Q.from_rotvec, [np.zeros(3), np.pi * n]),
+        (Q.to_rotvec, [[1.0, 0, 0, 0], [0.0, *n]]),
+        (Q.exp, [[0.5, 0, 0, 0]]),
+        (Q.log, [[1.0, 0, 0, 0]]),
+        (lambda x: Q.slerp(x[:4], x[4:8], x[8]), [np.concatenate([q0, q0, [t]]) for t in (0, 1)]),
+    ]
+    for fn, points in cases:
+        hess = jax.jit(jax.vmap(jax.hessian(fn)))(jnp.asarray(np.stack(points), jnp.float64))
+        assert_finite(hess, "second derivatives")
+    # d^2/dw^2 of from_rotvec at 0 along e_x: w-entry -1/4 (cos(t/2)), others 0.
+    hess = np.array(jax.hessian(Q.from_rotvec)(jnp.zeros(3)))
+    np.testing.assert_allclose(hess[0], -0.25 * np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(hess[1:], 0.0, atol=1e-12)
+
+
 # ---------------------------------------------------------------------------
 # Transforms, shapes, dtypes, errors
 # ---------------------------------------------------------------------------
