@@ -100,10 +100,11 @@ def taylor_where(
 
 
 def safe_norm(v: Array, axis: int = -1, keepdims: bool = False) -> Array:
-    """Euclidean norm whose gradient at 0 is 0 instead of NaN."""
+    """Euclidean norm whose gradient at 0 is 0 instead of NaN (NaN stays NaN)."""
     sq = jnp.sum(v * v, axis=axis, keepdims=keepdims)
     positive = sq > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+    # At 0 the selected branch is sq itself: value 0, gradient 2 v = 0.
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), sq)
 
 
 def default_atol(dtype: np.dtype) -> float:

@@ -435,9 +435,9 @@ def to_axis_angle(R: ArrayLike) -> tuple[Array, Array]:
     q = from_matrix_raw(R)
     v = q[..., 1:]
     norm = safe_norm(v, keepdims=True)
-    positive = norm > 0
+    at_identity = norm == 0  # NaN is not 0: NaN in gives NaN out
     x_axis = jnp.zeros_like(v).at[..., 0].set(1.0)
-    axis = jnp.where(positive, v / jnp.where(positive, norm, 1.0), x_axis)
+    axis = jnp.where(at_identity, x_axis, v / jnp.where(at_identity, 1.0, norm))
     angle = 2.0 * jnp.arctan2(norm[..., 0], q[..., 0])
     return axis.astype(dtype), angle.astype(dtype)
 

@@ -5,6 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
+from scipy.spatial.transform import Rotation, Slerp
+
+import so3jax as so3
+
 from helpers import (
     as_jnp,
     as_np64,
@@ -18,9 +22,6 @@ from helpers import (
     rng,
     rotation_angle_error,
 )
-from scipy.spatial.transform import Rotation, Slerp
-
-import so3jax as so3
 
 N = 1000
 
