@@ -9,12 +9,16 @@ The copy bound of an op is a jitted ``a + b`` that reads and writes the same byt
 (for multiply: two (N, 4) inputs, one (N, 4) output): a memory-bound kernel cannot
 beat it by much.
 
+``--accuracy`` (run on its own, with x64 on) prints the worst errors against scipy
+float64 on random rotations and an edge corpus, for float32 and float64 inputs.
+
 ``--forms`` also times the candidate formulas for multiply and apply, alone and
 chained 20 deep inside one jit (the XLA fusion trap), which is how the library's
 forms were chosen.
 
     python benchmarks/bench_quat.py            # batch 1e6, 7 rounds
     python benchmarks/bench_quat.py --quick    # batch 1e4, 3 rounds: seconds
+    python benchmarks/bench_quat.py --accuracy
 """
 
 from __future__ import annotations
@@ -294,6 +298,107 @@ def run_peers(n: int, chain_batch: int, rounds: int, with_scipy: bool) -> None:
     }
     report(f"50 multiplies chained in one jit, batch {chain_batch}", race(contenders, rounds))
 
+    def grad_of(chain):
+        return jax.grad(lambda a, b: jnp.sum(chain(a, b)[..., 0]))
+
+    def scan_of(f):
+        def scanned(a, b):
+            return jax.lax.scan(lambda x, _: (f(x, b), None), a, None, length=50)[0]
+
+        return scanned
+
+    jaxlie_mul = lambda a, b: (SO3(a) @ SO3(b)).wxyz  # noqa: E731
+    contenders = {
+        "so3jax": (grad_of(_chain_mul(Q.multiply, 50)), (pc, qc), True),
+        "jaxlie": (grad_of(_chain_mul(jaxlie_mul, 50)), (pc, qc), True),
+    }
+    report(f"gradient of the 50-multiply chain, batch {chain_batch}", race(contenders, rounds))
+    contenders = {
+        "so3jax": (scan_of(Q.multiply), (pc, qc), True),
+        "jaxlie": (scan_of(jaxlie_mul), (pc, qc), True),
+    }
+    report(f"50 multiplies in lax.scan, batch {chain_batch}", race(contenders, rounds))
+
+
+# ---------------------------------------------------------------------------
+# Accuracy against scipy float64 (--accuracy)
+# ---------------------------------------------------------------------------
+
+
+def _edge_quats() -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    angles = [0.0, 1e-12, 1e-8, 1e-4, 1.0, np.pi - 1e-2, np.pi - 1e-4, np.pi - 1e-6, np.pi]
+    axes = np.concatenate([np.eye(3), Rotation.random(3, random_state=0).as_rotvec()])
+    axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
+    w = (np.asarray(angles)[:, None, None] * axes[None]).reshape(-1, 3)
+    q = Rotation.from_rotvec(w).as_quat(scalar_first=True)
+    extra = np.array([[1e-12, 0, 1, 0], [1e-12, 1, 2, 3], [-1, 1e-8, 0, 0], [-1, 1e-12, 0, 0]])
+    extra = extra / np.linalg.norm(extra, axis=-1, keepdims=True)
+    q = np.concatenate([q, extra])
+    return np.concatenate([q, -q])
+
+
+def run_accuracy(n: int) -> None:
+    from scipy.spatial.transform import Rotation
+
+    def rot(q):
+        return Rotation.from_quat(np.array(q, np.float64), scalar_first=True)
+
+    def sign_blind(a, b):
+        return np.minimum(np.abs(a - b).max(-1), np.abs(a + b).max(-1)).max()
+
+    edge = _edge_quats()
+    base = np.concatenate([Rotation.random(n, random_state=1).as_quat(scalar_first=True), edge])
+    other = Rotation.random(len(base), random_state=2).as_quat(scalar_first=True)
+    vec = np.random.default_rng(3).normal(size=(len(base), 3))
+    t = np.random.default_rng(4).uniform(-0.5, 1.5, size=len(base))
+    print(f"worst errors against scipy float64, {n} random rotations + {len(edge)} edge cases")
+    print(f"  {'function':40s} {'float32':>10s} {'float64':>10s}")
+    rows: dict[str, list[float]] = {}
+    for dtype in (np.float32, np.float64):
+        q = base.astype(dtype)
+        p = other.astype(dtype)
+        v = vec.astype(dtype)
+        tt = t.astype(dtype)
+        q64, p64, v64, t64 = (x.astype(np.float64) for x in (q, p, v, tt))
+        R = rot(q64).as_matrix().astype(dtype)
+        R64 = R.astype(np.float64)
+        err = {}
+        err["to_matrix (max entry)"] = np.abs(np.array(Q.to_matrix(q)) - rot(q64).as_matrix()).max()
+        err["from_matrix (sign-blind, max entry)"] = sign_blind(
+            np.array(Q.from_matrix(R), np.float64),
+            Rotation.from_matrix(R64).as_quat(scalar_first=True),
+        )
+        w64 = rot(q64).as_rotvec().astype(dtype)
+        err["from_rotvec (max entry)"] = np.abs(
+            np.array(Q.from_rotvec(w64), np.float64)
+            - Rotation.from_rotvec(w64.astype(np.float64)).as_quat(scalar_first=True)
+        ).max()
+        got = np.array(Q.to_rotvec(q), np.float64)
+        err["to_rotvec (angle of residual rotation, rad)"] = (
+            (Rotation.from_rotvec(got).inv() * rot(q64)).magnitude().max()
+        )
+        err["apply (|error| / |v|)"] = (
+            np.abs(np.array(Q.apply(q, v), np.float64) - rot(q64).apply(v64)).max(-1)
+            / np.linalg.norm(v64, axis=-1)
+        ).max()
+        prod = np.array(Q.multiply(q, p), np.float64)
+        err["multiply (sign-blind, max entry)"] = sign_blind(
+            prod, (rot(q64) * rot(p64)).as_quat(scalar_first=True)
+        )
+        s = np.array(Q.slerp(q, p, tt), np.float64)
+        ref = rot(q64) * Rotation.from_rotvec(
+            t64[:, None] * (rot(q64).inv() * rot(p64)).as_rotvec()
+        )
+        err["slerp (angle to closed form, rad)"] = (rot(s).inv() * ref).magnitude().max()
+        d = np.array(Q.distance(q, p), np.float64)
+        err["distance (rad)"] = np.abs(d - (rot(q64).inv() * rot(p64)).magnitude()).max()
+        for name, e in err.items():
+            rows.setdefault(name, []).append(float(e))
+    for name, (e32, e64) in rows.items():
+        print(f"  {name:40s} {e32:10.2e} {e64:10.2e}")
+
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -303,7 +408,12 @@ def main() -> None:
     parser.add_argument("--chain-batch", type=int, default=100_000)
     parser.add_argument("--forms", action="store_true", help="also time candidate formulas")
     parser.add_argument("--no-scipy", action="store_true")
+    parser.add_argument("--accuracy", action="store_true", help="errors against scipy only")
     args = parser.parse_args()
+    if args.accuracy:
+        jax.config.update("jax_enable_x64", True)
+        run_accuracy(10_000 if args.quick else 100_000)
+        return
     if args.quick:
         args.batch, args.rounds, args.chain_batch = 10_000, 3, 1_000
     print(f"jax {jax.__version__} on {jax.devices()[0].device_kind}; x64 {jax.config.x64_enabled}")
