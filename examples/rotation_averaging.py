@@ -418,6 +418,7 @@ def average_rotations(
     cg_max_steps: int = 2000,
     mesh: Any = None,
     R_init: ArrayLike | None = None,
+    callback: Any = None,
 ) -> tuple[Array, dict[str, Any]]:
     r"""Absolute rotations from relative ones: chordal initialisation, then refinement.
 
@@ -461,6 +462,8 @@ def average_rotations(
         mesh: a 1-D ``jax.sharding.Mesh``: the edge arrays are padded with zero-weight
             edges and sharded over its devices; node arrays are replicated.
         R_init: (n, 3, 3) starting rotations instead of the chordal initialisation.
+        callback: called as ``callback(k, R)`` with the estimate after outer iteration
+            k (k = 0: the initialisation), e.g. to record the error per iteration.
 
     Returns:
         R, (n, 3, 3) absolute rotations with R[0] = I, and ``info``: ``R_chordal``
@@ -499,7 +502,7 @@ def average_rotations(
     atol = (1e-5 if single else 1e-8) if atol is None else atol
     init_rtol = (1e-6 if single else 1e-10) if init_rtol is None else init_rtol
     cg_rtol = (1e-4 if single else 1e-6) if cg_rtol is None else cg_rtol
-    irls_tol = (1e-5 if single else 1e-9) if irls_tol is None else irls_tol
+    irls_tol = (1e-5 if single else 1e-7) if irls_tol is None else irls_tol
     base_w = jnp.ones((m,), dtype) if weights is None else jnp.asarray(weights).astype(dtype)
     if mesh is not None:
         edges, R_rel, base_w, _ = _pad_and_shard(edges, R_rel, base_w, mesh)
@@ -520,6 +523,8 @@ def average_rotations(
         R = jnp.asarray(R_init).astype(dtype)
     info["R_chordal"] = R
     costs = [tuple(float(c) for c in _costs_jit(R, edges, R_rel, base_w))]
+    if callback is not None:
+        callback(0, R)
     results, steps = [], []
     w = base_w
     if refine:
@@ -556,6 +561,8 @@ def average_rotations(
             results.append(int(result))
             steps.append(int(n_steps))
             costs.append(tuple(float(c) for c in _costs_jit(R, edges, R_rel, base_w)))
+            if callback is not None:
+                callback(len(results), R)
             if robust is None and moved < irls_tol:
                 break  # the re-centred solve did not move: converged
             if robust is not None and moved < irls_tol and not stage_start:
@@ -846,7 +853,6 @@ def main() -> None:
         R_gt = chain_rotations(truth.edges, truth.R_rel, truth.num_nodes)
         print(f"sphere2500: {graph.num_nodes} poses, {len(graph.edges)} edges")
         args = (graph.edges, graph.R_rel, graph.num_nodes)
-        (R, info), t_first = _timed(average_rotations, *args, cost="chordal")
         (R, info), t_solve = _timed(average_rotations, *args, cost="chordal")
         ours = evaluate(R, R_gt)
         chordal = evaluate(info["R_chordal"], R_gt)
@@ -858,8 +864,8 @@ def main() -> None:
         print(f"  so3jax chordal init    {chordal['mean_deg']:.3f} / {chordal['median_deg']:.3f}")
         print(
             f"  so3jax refined         {ours['mean_deg']:.3f} / {ours['median_deg']:.3f}"
-            f"   chordal cost {info['chordal_cost']:.4f}  solve {t_solve:.2f} s"
-            f" (first call with compile {t_first:.2f} s)"
+            f"   chordal cost {info['chordal_cost']:.4f}  {t_solve:.2f} s with compile"
+            " (benchmarks/bench_rotation_averaging.py times it apart)"
         )
         print(
             f"  gtsam InitializePose3  {theirs['mean_deg']:.3f} / {theirs['median_deg']:.3f}"
@@ -873,20 +879,26 @@ def main() -> None:
         axes[0].set_title("sphere2500")
         axes[0].legend()
 
-    data = synthetic_graph(500, degree=8, noise_deg=5.0, outlier_fraction=0.2, seed=1)
-    print("synthetic: 500 nodes, 5 deg noise, 20% outliers")
-    args = (data["edges"], data["R_rel"], 500)
+    data = synthetic_graph(300, degree=10, noise_deg=5.0, outlier_fraction=0.2, seed=1)
+    print("synthetic: 300 nodes, mean degree 10, 5 deg noise, 20% outliers")
+    args = (data["edges"], data["R_rel"], 300)
     for robust in (None, "geman_mcclure"):
-        (R, info), t = _timed(average_rotations, *args, robust=robust)
+        history = []
+
+        def record(k, R_k, history=history):
+            history.append(evaluate(R_k, data["R_true"])["median_deg"])
+
+        (R, info), t = _timed(average_rotations, *args, robust=robust, callback=record)
         res = evaluate(R, data["R_true"])
         name = robust or "least squares"
         print(
             f"  {name:14s} {res['mean_deg']:.3f} / {res['median_deg']:.3f} deg,"
             f" {info['iterations']} solves, {t:.2f} s (with compile)"
         )
-        axes[1].semilogy([c[0] for c in info["costs"]], "o-", label=name)
-    axes[1].set_xlabel("outer iteration (0 = chordal init)")
-    axes[1].set_ylabel("geodesic cost sum |r|^2 (unit weights)")
+        axes[1].semilogy(history, "o-", label=name)
+    axes[1].axhline(5.0, color="gray", ls=":", label="edge noise (rms)")
+    axes[1].set_xlabel("outer iteration (0 = chordal init; robust: 10 L1, then GM)")
+    axes[1].set_ylabel("median error to ground truth (deg)")
     axes[1].set_title("synthetic, 20% outliers")
     axes[1].legend()
     fig.tight_layout()
