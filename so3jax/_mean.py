@@ -30,7 +30,11 @@ def _prepare_samples(fn: str, R: ArrayLike, weights: ArrayLike | None):
 
 
 def chordal_mean_raw(R: Array, w: Array) -> Array:
-    return _project_raw(jnp.einsum("...n,...nij->...ij", w, R))
+    M = jnp.einsum("...n,...nij->...ij", w, R)
+    # No data (all weights zero): the identity, with a zero (not NaN) derivative.
+    empty = jnp.all(M == 0, axis=(-2, -1))[..., None, None]
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=M.dtype), M.shape)
+    return jnp.where(empty, eye, _project_raw(jnp.where(empty, eye, M)))
 
 
 def _residuals(X: Array, R: Array) -> Array:
@@ -83,12 +87,15 @@ def _solve3(M: Array, v: Array) -> Array:
 
     x_0 = (c_1 x c_2).v / det, x_1 = (c_2 x c_0).v / det, x_2 = (c_0 x c_1).v / det.
     The matrices solved here (the Gauss-Newton and stationarity Jacobians) are
-    well conditioned wherever the average is unique.
+    well conditioned wherever the average is unique; a singular one gives 0.
     """
     c0, c1, c2 = M[..., :, 0], M[..., :, 1], M[..., :, 2]
     rows = jnp.stack([cross(c1, c2), cross(c2, c0), cross(c0, c1)], axis=-2)
     det = jnp.sum(c0 * rows[..., 0, :], axis=-1)
-    return jnp.einsum("...ij,...j->...i", rows, v) / det[..., None]
+    # det = 0 only without data (all weights zero): no step, and a zero derivative.
+    singular = det == 0
+    x = jnp.einsum("...ij,...j->...i", rows, v) / jnp.where(singular, 1.0, det)[..., None]
+    return jnp.where(singular[..., None], 0.0, x)
 
 
 def _implicit_step(X: Array, M: Array, F: Array) -> Array:
@@ -106,11 +113,9 @@ def _gauss_newton_step(X: Array, R: Array, w: Array) -> Array:
     # equations use J^T r = r (J_l^-1(r)^T r = r).
     r = _residuals(X, R)
     J = _left_jacobian_inverse(r)
-    total = jnp.sum(w, axis=-1)[..., None]
     N = jnp.einsum("...n,...nki,...nkj->...ij", w, J, J)
     g = jnp.einsum("...n,...ni->...i", w, r)
-    # Scaled by 1/W so that tol measures an angle, whatever the weights' units.
-    return _solve3(N / total[..., None], g / total)
+    return _solve3(N, g)
 
 
 _gauss_newton_loop = _make_loop(_gauss_newton_step)
@@ -215,7 +220,7 @@ def chordal_mean(R: ArrayLike, weights: ArrayLike | None = None) -> Array:
     determinant fixed). Since |R(p) - R(q)|_F^2 = 8 (1 - (p.q)^2) for unit quaternions,
     this equals the quaternion eigenvector mean of Markley et al. 2007 (scipy's
     ``Rotation.mean``). Derivatives are finite wherever the mean is unique
-    (s_2 + det s_3 > 0 for the singular values of M).
+    (s_2 + det s_3 > 0 for the singular values of M). All weights zero: the identity.
 
     Args:
         R: rotation matrices, shape (..., n, 3, 3); the mean is over axis -3.
@@ -244,10 +249,12 @@ def geodesic_mean(
     Stationarity: sum_i w_i log(R^T R_i) = 0. Riemannian Gauss-Newton from the chordal
     mean: with r_i = log(R^T R_i) and J_i = J_l^-1(r_i),
     d = (sum_i w_i J_i^T J_i)^-1 sum_i w_i r_i, R <- R exp(d), in a ``lax.while_loop``
-    until every |d| < tol or ``max_iter`` steps. The mean is unique for samples
-    within a geodesic ball of radius pi/2 (Karcher 1977); outside that the iteration
-    finds a local minimiser. The derivative is the implicit one at the result
-    (first order exact at a converged stationary point).
+    until every |d| < tol or ``max_iter`` steps (about 10 for a spread of 0.3 rad in
+    float64). The mean is unique for samples within a geodesic ball of radius pi/2
+    (Hartley et al. 2013); outside that the iteration finds a local minimiser. The
+    derivative is the implicit one at the result, exact to first order at a
+    converged stationary point: (sum_i w_i J_l^-1(r_i))^-1 sum_i d(w_i r_i).
+    All weights zero: the identity.
 
     Args:
         R: rotation matrices, shape (..., n, 3, 3); the mean is over axis -3.
@@ -279,20 +286,27 @@ def geodesic_median(
     r"""Geodesic median (robust L1 mean): argmin over SO(3) of sum_i w_i d(R, R_i).
 
     Weiszfeld on SO(3) from the chordal mean: with r_i = log(R^T R_i),
-    d = (sum_i w_i r_i / |r_i|) / (sum_i w_i / |r_i|), R <- R exp(d). Samples on the
-    iterate (|r_i| < eps^(2/3)) are set apart by the Vardi-Zhang rule: with their
-    total weight eta and the pull p = sum_others w_i r_i / |r_i|, the step is scaled
-    by max(0, 1 - eta / |p|), which keeps the iterate on a sample that is the median
-    (|p| <= eta) and moves it off one that is not. No distance is ever divided by
-    when zero. A result on a sample is that sample exactly and its derivative follows
-    it; elsewhere the derivative is the implicit one of sum_i w_i r_i / |r_i| = 0.
-    It is undefined where the median is not unique (e.g. all samples on one geodesic).
+    T = (sum_i w_i r_i / |r_i|) / (sum_i w_i / |r_i|), R <- R exp(T). Samples on the
+    iterate (|r_i| < eps^(2/3): 4e-11 rad float64, 2e-5 rad float32) are set apart
+    by the Vardi-Zhang rule: with their total weight eta and the pull
+    p = sum_others w_i r_i / |r_i|, T is scaled by max(0, 1 - eta / |p|), which keeps
+    the iterate on a sample that is the median (|p| <= eta) and moves it off one that
+    is not; no distance is divided by when zero. Where the Newton step on
+    sum_i w_i r_i / |r_i| = 0 lowers the cost more than T, it is taken instead
+    (Weiszfeld alone crawls when the median is near a sample). The loop stops when
+    every step is below ``tol`` or after ``max_iter`` steps.
+
+    A result on a sample is that sample exactly and its derivative follows that
+    sample alone; elsewhere the derivative is the implicit one of
+    sum_i w_i r_i / |r_i| = 0 (first order). It is undefined where the median is not
+    unique (e.g. an even number of samples on one geodesic). All weights zero: the
+    identity.
 
     Args:
         R: rotation matrices, shape (..., n, 3, 3); the median is over axis -3.
         weights: non-negative weights, shape (..., n), default all ones.
         tol: stopping threshold on the step, radians; default eps^0.8 of the dtype.
-        max_iter: iteration cap (Weiszfeld converges linearly).
+        max_iter: iteration cap.
 
     Returns:
         Rotation matrices, shape (..., 3, 3).

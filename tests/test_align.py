@@ -10,10 +10,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import BATCH_SHAPES, assert_finite, check_transforms, rng, rotation_angle_error
 from scipy.spatial.transform import Rotation
 
 import so3jax as so3
+
+from helpers import BATCH_SHAPES, assert_finite, check_transforms, rng, rotation_angle_error
 
 N = 40
 

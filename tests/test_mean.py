@@ -11,10 +11,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import BATCH_SHAPES, assert_finite, check_transforms, rng, rotation_angle_error
 from scipy.spatial.transform import Rotation, Slerp
 
 import so3jax as so3
+
+from helpers import BATCH_SHAPES, assert_finite, check_transforms, rng, rotation_angle_error
 
 N = 16
 MEANS = [so3.chordal_mean, so3.geodesic_mean, so3.geodesic_median]
@@ -278,11 +279,24 @@ def test_mean_dtypes_and_nan():
     assert got16.dtype == jnp.bfloat16
     ref16 = Rotation.from_matrix(R).mean().as_matrix()
     assert rotation_angle_error(np.asarray(got16, np.float64), ref16) <= 0.05
-    # NaN in gives NaN out, and the loops stop.
+    # NaN in gives NaN out, and the loops stop; no data (all weights zero) gives
+    # the identity.
     bad = R.copy()
     bad[3] = np.nan
     for name in JIT:
         assert np.isnan(np.asarray(JIT[name](bad, w))).all()
+        np.testing.assert_array_equal(np.asarray(JIT[name](R, np.zeros(N))), np.eye(3))
+
+
+def test_iteration_options():
+    """max_iter=0 returns the start, the chordal mean (scipy's); a loose tol stops early."""
+    R, w, _ = _cloud()
+    start = jax.jit(lambda R_, w_: so3.geodesic_median(R_, w_, max_iter=0))(R, w)
+    ref = Rotation.from_matrix(R).mean(w).as_matrix()
+    assert rotation_angle_error(start, ref) <= 1e-13
+    loose = jax.jit(lambda R_, w_: so3.geodesic_mean(R_, w_, tol=1e-3))(R, w)
+    F = np.einsum("n,ni->i", w, _scipy_logs(loose, R))
+    assert 1e-12 < np.abs(F).max() / w.sum() <= 1e-3
 
 
 def test_mean_shape_errors():
