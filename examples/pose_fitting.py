@@ -52,6 +52,8 @@ References:
 
 from __future__ import annotations
 
+import os
+import time
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -119,16 +121,28 @@ def rotate_points(R0: Array, w: Array, P: Array) -> Array:
     return so3.apply(so3.lplus(R0, w), P)
 
 
-@rotate_points.defjvp
+def _is_zero(tangent) -> bool:
+    return isinstance(tangent, jax.custom_derivatives.SymbolicZero)
+
+
 def _rotate_points_jvp(primals, tangents):
     R0, w, P = primals
     dR0, dw, dP = tangents
     R = so3.lplus(R0, w)
     RP = so3.apply(R, P)
-    J = so3.apply_jacobian(R, P)
-    tangent = jnp.einsum("nij,j->ni", J, dw) + so3.apply(R, dP)
-    tangent = tangent + so3.apply(so3.compose(so3.exp(w), dR0), P)
+    # Symbolic zeros skip the terms of inputs not being differentiated (R0 and P
+    # inside the solver): the linearised residual is then just J dw + dt.
+    tangent = jnp.zeros_like(RP)
+    if not _is_zero(dw):
+        tangent = tangent + jnp.einsum("nij,j->ni", so3.apply_jacobian(R, P), dw)
+    if not _is_zero(dP):
+        tangent = tangent + so3.apply(R, dP)
+    if not _is_zero(dR0):
+        tangent = tangent + so3.apply(so3.compose(so3.exp(w), dR0), P)
     return RP, tangent
+
+
+rotate_points.defjvp(_rotate_points_jvp, symbolic_zeros=True)
 
 
 def rigid_residuals(w: Array, dt: Array, R0: Array, t0: Array, P: Array, Q: Array) -> Array:
@@ -348,12 +362,14 @@ def _fit_one(residual_fn, R0, t0, data, weights, extra_ok, cfg):
         sol = optx.least_squares(fn, solver, (zero, zero), (R, t), max_steps=steps, throw=False)
         w, dt = sol.value
         finite = jnp.all(jnp.isfinite(w)) & jnp.all(jnp.isfinite(dt))
-        # A zero increment only means convergence if the solve terminated by its own
-        # criterion (not: every step rejected until max_steps).
+        # A small increment means convergence if the solve terminated by its own
+        # criterion, or moved at all: an increment of exactly zero from a solve that hit
+        # max_steps means every step was rejected (damping still too low), not a minimum.
+        moved = jnp.any(w != 0) | jnp.any(dt != 0)
         small = (
             (jnp.linalg.norm(w) <= tol)
             & (jnp.linalg.norm(dt) <= tol * (1 + jnp.linalg.norm(t)))
-            & (sol.result == optx.RESULTS.successful)
+            & ((sol.result == optx.RESULTS.successful) | moved)
         )
         R_new = jnp.where(finite, so3.lplus(R, w), R)
         t_new = jnp.where(finite, t + dt, t)
@@ -405,15 +421,25 @@ def _fit_one(residual_fn, R0, t0, data, weights, extra_ok, cfg):
     return R, t, FitInfo(success, result, steps, k, cost)
 
 
-def _batched(fn, batch: tuple[int, ...], args: tuple, core_ndims: tuple[int, ...]):
-    """Apply a one-problem function over the flattened leading batch axes."""
+def _batched(fn, batch: tuple[int, ...], args: tuple, core_ndims: tuple[int, ...], chunk: int):
+    """Apply a one-problem function over the flattened leading batch axes.
+
+    Problems are vmapped in chunks of ``chunk`` (``lax.map(..., batch_size=chunk)``): the
+    working set of a chunk stays in cache (measured here: 1000 problems of 100 points in
+    one vmap ran 3-4x slower per problem than 100), and a slow problem holds back only
+    its own chunk, since a vmapped while loop runs until its slowest member stops.
+    """
     if batch == ():
         return fn(*args)
     flat = [
         jnp.broadcast_to(a, batch + a.shape[a.ndim - k :]).reshape((-1,) + a.shape[a.ndim - k :])
         for a, k in zip(args, core_ndims, strict=True)
     ]
-    out = jax.vmap(fn)(*flat)
+    size = flat[0].shape[0]
+    if size <= chunk:
+        out = jax.vmap(fn)(*flat)
+    else:
+        out = jax.lax.map(lambda xs: fn(*xs), tuple(flat), batch_size=chunk)
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), out)
 
 
@@ -447,6 +473,7 @@ def fit_rigid(
     max_steps: int = 10,
     max_outer: int = 30,
     polish: int = 2,
+    chunk: int = 128,
 ) -> tuple[Array, Array, FitInfo]:
     r"""Rigid 3D-3D alignment: argmin over (R, t) of sum_i w_i rho(|R p_i + t - q_i|^2).
 
@@ -471,6 +498,7 @@ def fit_rigid(
             the increment, and the Jacobian's error, small).
         max_outer: maximum number of inner solves (re-centrings).
         polish: Gauss-Newton steps after convergence, for the last digits (0: none).
+        chunk: problems vmapped together; larger batches are mapped chunk by chunk.
 
     Returns:
         (R, t, info): rotations (..., 3, 3), translations (..., 3) in the dtype of P
@@ -511,7 +539,7 @@ def fit_rigid(
             rigid_residuals_data, R0, t0, (P, Q), w_pts, lambda R, t, data: jnp.array(True), cfg
         )
 
-    R, t, info = _batched(one, batch, (P, Q, R0, t0, w_pts), (2, 2, 2, 1, 1))
+    R, t, info = _batched(one, batch, (P, Q, R0, t0, w_pts), (2, 2, 2, 1, 1), chunk)
     return R.astype(out_dtype), t.astype(out_dtype), info._replace(cost=info.cost.astype(out_dtype))
 
 
@@ -536,6 +564,7 @@ def fit_camera_pose(
     max_steps: int = 10,
     max_outer: int = 30,
     polish: int = 2,
+    chunk: int = 128,
 ) -> tuple[Array, Array, FitInfo]:
     r"""Camera pose from 2D-3D matches (PnP): argmin sum_i w_i rho(|pi(R X_i + t) - uv_i|^2).
 
@@ -560,8 +589,8 @@ def fit_camera_pose(
         in_front: cheirality test on camera-frame points (..., 3) -> (...); default
             ``pinhole_in_front`` (z > 0) for ``pinhole``, ``bal_in_front`` for
             ``bal_project``, none otherwise.
-        rho, scale, weights, tol, max_steps, max_outer, polish: as in ``fit_rigid``; ``scale``
-            is in the units of uv (pixels).
+        rho, scale, weights, tol, max_steps, max_outer, polish, chunk: as in
+            ``fit_rigid``; ``scale`` is in the units of uv (pixels).
 
     Returns:
         (R, t, info): rotations (..., 3, 3), translations (..., 3) in the dtype of X,
@@ -609,7 +638,7 @@ def fit_camera_pose(
 
         return _fit_one(residual_fn, R0, t0, (X, uv), w_pts, cheirality, cfg)
 
-    R, t, info = _batched(one, batch, (X, uv, R0, t0, w_pts), (2, 2, 2, 1, 1))
+    R, t, info = _batched(one, batch, (X, uv, R0, t0, w_pts), (2, 2, 2, 1, 1), chunk)
     return R.astype(out_dtype), t.astype(out_dtype), info._replace(cost=info.cost.astype(out_dtype))
 
 
@@ -772,3 +801,190 @@ def fit_bal_cameras(
 
     p = problems
     return jax.vmap(one)(p["X"], p["uv"], p["weights"], p["camera"], R0, t0)
+
+
+# ---------------------------------------------------------------------------
+# Demo
+# ---------------------------------------------------------------------------
+
+
+def _angle_deg(R1, R2) -> np.ndarray:
+    """Angle of R1^T R2 in degrees, float64."""
+    return np.degrees(np.asarray(so3.distance(jnp.asarray(R1, jnp.float64), jnp.asarray(R2))))
+
+
+def _timed(fn, *args):
+    start = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, time.perf_counter() - start
+
+
+def _bal_path() -> str | None:
+    try:
+        import gtsam
+    except ImportError:
+        return None
+    return gtsam.findExampleDataFile("dubrovnik-3-7-pre")
+
+
+def main(batch: int = 200, n: int = 100, seed: int = 0) -> dict[str, Any]:
+    """Synthetic 3D-3D and PnP batches, the BAL cameras, a summary and a PNG.
+
+    Returns the figures printed, for the tests and the README.
+    """
+    jax.config.update("jax_enable_x64", True)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(seed)
+    summary: dict[str, Any] = {}
+    print(f"3D-3D: {batch} problems of {n} points, noise 0.01 (cloud radius ~1.7)")
+
+    # --- 3D-3D, clean: agreement with the closed form (Kabsch/Umeyama) -----------------
+    clean = make_rigid_problems(rng, batch, n, noise=0.01)
+    _, R_closed, _ = so3.umeyama(clean["Q"], clean["P"], with_scale=False)
+    fit = jax.jit(fit_rigid)
+    for start in (90.0, 179.0):
+        R0 = rotate_about_axis(rng, clean["R"], start)
+        (R, t, info), seconds = _timed(fit, clean["P"], clean["Q"], R0)
+        diff = _angle_deg(R, R_closed).max()
+        summary[f"rigid_{start:.0f}_vs_closed_deg"] = diff
+        print(
+            f"  start {start:5.1f} deg: {np.mean(info.success):.0%} converged, "
+            f"max |fit - closed form| {diff:.1e} deg, LM steps median "
+            f"{np.median(info.steps):.0f} max {np.max(info.steps)}, {seconds:.2f} s"
+        )
+
+    # --- 3D-3D, 20% gross outliers ----------------------------------------------------
+    dirty = make_rigid_problems(rng, batch, n, noise=0.01, outlier_fraction=0.2)
+    _, R_closed, _ = so3.umeyama(dirty["Q"], dirty["P"], with_scale=False)
+    R0 = rotate_about_axis(rng, dirty["R"], 179.0)
+    err_closed = _angle_deg(R_closed, dirty["R"])
+    R_huber, t_huber, info_h = jax.jit(partial_fit(rho="huber", scale=0.05))(
+        dirty["P"], dirty["Q"], R0
+    )
+    # Cauchy is not convex: start it from the Huber solution (from 179 degrees it can
+    # stop in a local minimum).
+    R_cauchy, _, info_c = jax.jit(partial_fit(rho="cauchy", scale=0.05))(
+        dirty["P"], dirty["Q"], R_huber, t_huber
+    )
+    err_huber = _angle_deg(R_huber, dirty["R"])
+    err_cauchy = _angle_deg(R_cauchy, dirty["R"])
+    print("  20% outliers, start 179 deg, error to the truth in degrees (median / max):")
+    for name, e, ok in [
+        ("closed form", err_closed, None),
+        ("Huber c=0.05", err_huber, info_h.success),
+        ("Cauchy c=0.05", err_cauchy, info_c.success),
+    ]:
+        extra = "" if ok is None else f"  ({np.mean(ok):.0%} converged)"
+        print(f"    {name:14s} {np.median(e):7.3f} / {e.max():7.3f}{extra}")
+    summary.update(outlier_closed_median_deg=np.median(err_closed))
+    summary.update(outlier_huber_max_deg=err_huber.max(), outlier_cauchy_max_deg=err_cauchy.max())
+
+    # Error against the closed form after each re-centring (one inner LM solve each).
+    step = jax.jit(lambda P, Q, R, t: fit_rigid(P, Q, R, t, max_outer=1, polish=0))
+    R = rotate_about_axis(rng, clean["R"], 179.0)
+    t = clean["Q"].mean(1) - np.einsum("bij,bj->bi", R, clean["P"].mean(1))
+    _, R_closed, _ = so3.umeyama(clean["Q"], clean["P"], with_scale=False)
+    history = [_angle_deg(R, R_closed)]
+    for _ in range(8):
+        R, t, _ = step(clean["P"], clean["Q"], R, t)
+        history.append(_angle_deg(R, R_closed))
+    history = np.maximum(np.array(history), 1e-16)
+
+    # --- PnP ---------------------------------------------------------------------------
+    m = 30
+    pnp = make_pnp_problems(rng, batch, m, noise_px=1.0)
+    K = jnp.asarray(pnp["intrinsics"])
+    solve_pnp = jax.jit(lambda X, uv, R0, t0: fit_camera_pose(X, uv, pinhole, K, R0, t0))
+    print(f"PnP: {batch} pinhole cameras (f = 500 px), {m} points each, 1 px noise")
+    for start in (90.0, 179.0):
+        R0, t0 = start_about_centroid(rng, pnp["X"], pnp["R"], pnp["t"], start)
+        (R, t, info), seconds = _timed(solve_pnp, pnp["X"], pnp["uv"], R0, t0)
+        e = _angle_deg(R, pnp["R"])
+        ok = np.asarray(info.success)
+        wrong = ok & (e > 5)
+        summary[f"pnp_{start:.0f}_success"] = ok.mean()
+        print(
+            f"  start {start:5.1f} deg (about the cloud's centre): {ok.mean():.0%} succeeded, "
+            f"{wrong.sum()} wrong successes, error to truth median {np.median(e[ok]):.3f} deg, "
+            f"{seconds:.2f} s"
+        )
+    R0, _ = start_about_centroid(rng, pnp["X"], pnp["R"], pnp["t"], 179.0)
+    c = pnp["X"].mean(1)
+    t0 = -(np.einsum("bij,bj->bi", pnp["R"], c) + pnp["t"]) - np.einsum("bij,bj->bi", R0, c)
+    R, t, info = solve_pnp(pnp["X"], pnp["uv"], R0, t0)
+    ok = np.asarray(info.success)
+    e = _angle_deg(R, pnp["R"])
+    summary["pnp_behind_wrong_success"] = int((ok & (e > 5)).sum())
+    print(
+        f"  all points behind the camera at the start: {ok.sum()} succeeded "
+        f"(all within {e[ok].max() if ok.any() else 0:.2f} deg), {(~ok).sum()} reported failed"
+    )
+
+    # --- Real data: BAL ----------------------------------------------------------------
+    path = _bal_path()
+    if path is None:
+        print("BAL: gtsam is not installed, skipping the real-data demo (pip install gtsam)")
+    else:
+        bal = load_bal(path)
+        problems = bal_pose_problems(bal)
+        n_cam = len(problems["R"])
+        print(
+            f"BAL {os.path.basename(path)}: {n_cam} cameras, {len(bal['points'])} points, "
+            f"{len(bal['uv'])} observations; each pose refitted from a start 60 deg away"
+        )
+        R0, t0 = start_about_centroid(rng, problems["X"], problems["R"], problems["t"], 60.0)
+        R, t, info = jax.jit(fit_bal_cameras)(problems, R0, t0)
+        e = _angle_deg(R, problems["R"])
+        for c in range(n_cam):
+            k = int(problems["weights"][c].sum())
+            print(
+                f"  camera {c}: {k} observations, {'ok' if info.success[c] else 'FAILED'}, "
+                f"{e[c]:.3f} deg from the file's pose, rms reprojection "
+                f"{np.sqrt(float(info.cost[c]) / k):.2f} px"
+            )
+        summary["bal_max_deg"] = e.max()
+
+    # --- Plot --------------------------------------------------------------------------
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    ax = axes[0]
+    it = np.arange(len(history))
+    ax.semilogy(it, np.median(history, axis=1), "o-", label="median")
+    ax.semilogy(it, history.max(axis=1), "s--", label="max")
+    ax.set_xlabel("re-centrings (inner Levenberg-Marquardt solves of <= 10 steps)")
+    ax.set_ylabel("angle to the closed form (deg)")
+    ax.set_title(f"3D-3D from 179 deg, {batch} problems")
+    ax.legend()
+    ax = axes[1]
+    bins = np.logspace(-3, 2, 40)
+    for name, e in [("closed form", err_closed), ("Huber", err_huber), ("Cauchy", err_cauchy)]:
+        ax.hist(np.maximum(e, 1e-3), bins=bins, histtype="step", label=name)
+    ax.set_xscale("log")
+    ax.set_xlabel("rotation error to the truth (deg)")
+    ax.set_ylabel("problems")
+    ax.set_title("20% gross outliers")
+    ax.legend()
+    fig.tight_layout()
+    out = os.path.join(os.path.dirname(os.path.abspath(__file__)), "figures", "pose_fitting.png")
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    fig.savefig(out, dpi=100)
+    print(f"wrote {out}")
+    return summary
+
+
+def partial_fit(**kwargs) -> Callable:
+    """``fit_rigid`` with keyword options fixed (for ``jax.jit``)."""
+
+    def fit(P, Q, R0=None, t0=None):
+        return fit_rigid(P, Q, R0, t0, **kwargs)
+
+    return fit
+
+
+if __name__ == "__main__":
+    start = time.perf_counter()
+    main()
+    print(f"total {time.perf_counter() - start:.1f} s")

@@ -17,11 +17,12 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
-from helpers import random_rotations, rotation_angle_error
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 import so3jax as so3
+
+from helpers import random_rotations, rotation_angle_error
 
 
 def _load_example():
@@ -124,10 +125,11 @@ def test_rho_over_s_closed_forms_and_gradients(dtype, tol):
     u = s / c**2
     cauchy = np.where(u > 0, np.log1p(u) / np.where(u > 0, u, 1), 1.0)
     for rho, ref in [("huber", huber), ("cauchy", cauchy), (None, np.ones_like(s))]:
-        got = pf.rho_over_s(s_j, rho, c)
+        f = jax.jit(lambda x, rho=rho: pf.rho_over_s(x, rho, c))
+        got = f(s_j)
         assert got.dtype == dtype
         np.testing.assert_allclose(np.asarray(got, np.float64), ref, rtol=10 * tol, atol=0)
-        grad = jax.vmap(jax.grad(lambda x, rho=rho: pf.rho_over_s(x, rho, c)))(s_j)
+        grad = jax.jit(jax.vmap(jax.grad(f)))(s_j)
         assert np.all(np.isfinite(np.asarray(grad)))
     # d/ds (log1p(u)/u) at 0 is -1/(2 c^2).
     g0 = jax.grad(lambda x: pf.rho_over_s(x, "cauchy", c))(jnp.asarray(0.0, dtype))
@@ -198,7 +200,7 @@ def test_fit_rigid_robust_to_outliers(rho, start):
     closed = degrees(kabsch(d["P"], d["Q"]), d["R"])
     assert closed.min() > 0.5  # the plain closed form is off on every problem
     R0 = pf.rotate_about_axis(np.random.default_rng(14), d["R"], start)
-    R, t, info = jax.jit(functools.partial(pf.fit_rigid, rho=rho, scale=0.05))(d["P"], d["Q"], R0)
+    R, t, info = _rigid(d["P"], d["Q"], R0, _ones(d), rho=rho)
     assert np.all(np.asarray(info.success))
     assert degrees(R, d["R"]).max() < 0.5
 
@@ -241,6 +243,16 @@ def test_fit_vmap_agrees_with_batched_jit(dtype):
     np.testing.assert_array_equal(np.asarray(batched[2].success), np.asarray(vmapped[2].success))
 
 
+def test_fit_chunked_equals_one_vmap():
+    """Batches larger than ``chunk`` go through lax.map over chunks: same answers."""
+    d = _rigid_data(0.0)
+    R0 = pf.rotate_about_axis(np.random.default_rng(17), d["R"], 90.0)
+    one = _rigid(d["P"], d["Q"], R0, _ones(d))
+    chunked = jax.jit(functools.partial(pf.fit_rigid, chunk=16))(d["P"], d["Q"], R0)
+    np.testing.assert_allclose(np.asarray(chunked[0]), np.asarray(one[0]), atol=1e-14, rtol=0)
+    np.testing.assert_array_equal(np.asarray(chunked[2].steps), np.asarray(one[2].steps))
+
+
 def test_shape_errors():
     P = np.zeros((5, 3))
     with pytest.raises(ValueError, match=r"fit_rigid: expected P of shape \(\.\.\., n, 3\)"):
@@ -266,8 +278,8 @@ def _scipy_pnp(X, uv, R, t):
         return (P[:, :2] / P[:, 2:] * K[:2] + K[2:] - uv).ravel()
 
     x0 = np.concatenate([Rotation.from_matrix(R).as_rotvec(), t])
-    x = least_squares(residual, x0, xtol=1e-15, ftol=1e-15, gtol=1e-15).x
-    return Rotation.from_rotvec(x[:3]).as_matrix(), x[3:]
+    sol = least_squares(residual, x0, xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    return Rotation.from_rotvec(sol.x[:3]).as_matrix(), sol.x[3:], 2 * sol.cost
 
 
 @functools.cache
@@ -287,6 +299,10 @@ def test_fit_camera_pose_from_90_degrees():
     ref = [_scipy_pnp(d["X"][b], d["uv"][b], d["R"][b], d["t"][b]) for b in range(100)]
     R_ref = np.stack([r[0] for r in ref])
     t_ref = np.stack([r[1] for r in ref])
+    cost_ref = np.array([r[2] for r in ref])
+    # scipy itself stops ~1e-7 deg from the minimum here (ill-conditioned rotation-translation
+    # coupling of a narrow field of view): compare poses to 1e-6 deg, costs to 1e-12.
+    assert np.all(np.asarray(info.cost) <= cost_ref * (1 + 1e-12))
     assert degrees(R, R_ref).max() < 1e-6
     np.testing.assert_allclose(np.asarray(t), t_ref, atol=1e-7)
     assert degrees(R, d["R"]).max() < 5.0  # and near the truth (1 px noise)
