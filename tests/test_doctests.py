@@ -1,0 +1,117 @@
+"""Run the docstring examples of every so3jax module as doctests.
+
+The examples assume ``import jax``, ``import jax.numpy as jnp``, ``import numpy as np``
+and ``import so3jax as so3`` (the globals given here). They run twice: as a reader
+runs them (x64 off, float32 results) and in the test configuration (x64 on). Printed
+numbers are compared to 2e-4 (the examples print 4 decimals), so float32 and float64
+results, and a printed -0. against 0., are both accepted; the text around the
+numbers must match up to whitespace.
+"""
+
+from __future__ import annotations
+
+import doctest
+import importlib
+import inspect
+import pkgutil
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import so3jax
+
+MODULES = sorted(["so3jax"] + [f"so3jax.{m.name}" for m in pkgutil.iter_modules(so3jax.__path__)])
+
+# One number as numpy and Python print it (also nan/inf).
+_NUMBER = re.compile(r"[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?|[-+]?nan|[-+]?inf")
+
+
+class NumericChecker(doctest.OutputChecker):
+    """Compare printed numbers to a tolerance, the text between them up to whitespace."""
+
+    atol = 2e-4
+    rtol = 1e-4
+
+    def check_output(self, want: str, got: str, optionflags: int) -> bool:
+        if super().check_output(want, got, optionflags):
+            return True
+        want_nums, got_nums = _NUMBER.findall(want), _NUMBER.findall(got)
+        if len(want_nums) != len(got_nums):
+            return False
+
+        def text(s: str) -> str:
+            return re.sub(r"\s+", "", _NUMBER.sub("#", s))
+
+        if text(want) != text(got):
+            return False
+        expected = np.array([float(x) for x in want_nums])
+        received = np.array([float(x) for x in got_nums])
+        return bool(np.allclose(received, expected, rtol=self.rtol, atol=self.atol, equal_nan=True))
+
+
+def _globs() -> dict:
+    return {"jax": jax, "jnp": jnp, "np": np, "so3": so3jax}
+
+
+def _run(module_name: str) -> tuple[int, int, str]:
+    module = importlib.import_module(module_name)
+    finder = doctest.DocTestFinder(exclude_empty=True)
+    flags = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE
+    runner = doctest.DocTestRunner(checker=NumericChecker(), optionflags=flags)
+    report: list[str] = []
+    for test in finder.find(module, module_name, globs=_globs()):
+        runner.run(test, out=report.append)
+    result = runner.summarize(verbose=False)
+    return result.failed, result.attempted, "".join(report)
+
+
+@pytest.mark.parametrize("x64", [False, True], ids=["x64-off", "x64-on"])
+@pytest.mark.parametrize("module_name", MODULES)
+def test_doctests(module_name, x64):
+    with jax.enable_x64(x64):
+        failed, _, report = _run(module_name)
+    assert failed == 0, report
+
+
+def _public_functions() -> dict[str, object]:
+    """Every public function: so3jax.NAME, so3jax.quat.NAME, so3jax.euler.NAME."""
+    out = {}
+    for prefix, namespace in [
+        ("so3", so3jax),
+        ("so3.quat", so3jax.quat),
+        ("so3.euler", so3jax.euler),
+    ]:
+        for name, obj in vars(namespace).items():
+            if not name.startswith("_") and inspect.isfunction(obj):
+                out[f"{prefix}.{name}"] = obj
+    return out
+
+
+# Modules whose examples are still to be written.
+PENDING_MODULES: set[str] = {
+    "so3jax._quat",
+    "so3jax._euler",
+    "so3jax._sixd",
+    "so3jax._mean",
+    "so3jax._align",
+}
+
+
+def test_every_public_function_has_an_example():
+    missing = [
+        name
+        for name, fn in _public_functions().items()
+        if fn.__module__ not in PENDING_MODULES and ">>>" not in (fn.__doc__ or "")
+    ]
+    assert not missing, f"public functions without a docstring example: {missing}"
+
+
+def test_the_checker_can_fail():
+    checker = NumericChecker()
+    assert checker.check_output("[0. 1. 0.]\n", "[-0.  1.00001  0.]\n", 0)
+    assert not checker.check_output("[0. 1. 0.]\n", "[0. 1.01 0.]\n", 0)
+    assert not checker.check_output("[0. 1. 0.]\n", "(0. 1. 0.)\n", 0)
+    assert not checker.check_output("[0. 1.]\n", "[0. 1. 0.]\n", 0)
