@@ -50,9 +50,9 @@ from ._mean import (
 
 __version__ = "0.1.0"
 from . import euler as euler
-from ._sixd import from_6d as from_6d
-from ._sixd import to_6d as to_6d
 from ._interop import from_jaxlie as from_jaxlie
 from ._interop import from_scipy as from_scipy
 from ._interop import to_jaxlie as to_jaxlie
 from ._interop import to_scipy as to_scipy
+from ._sixd import from_6d as from_6d
+from ._sixd import to_6d as to_6d

@@ -13,10 +13,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import BATCH_SHAPES, random_rotations, random_unit_vectors
 from scipy.spatial.transform import Rotation
 
 import so3jax as so3
+
+from helpers import BATCH_SHAPES, random_rotations, random_unit_vectors
 
 
 def _batch(shape, dtype, seed=3):
