@@ -827,7 +827,7 @@ def _bal_path() -> str | None:
     return gtsam.findExampleDataFile("dubrovnik-3-7-pre")
 
 
-def main(batch: int = 200, n: int = 100, seed: int = 0) -> dict[str, Any]:
+def main(batch: int = 128, n: int = 100, seed: int = 0) -> dict[str, Any]:
     """Synthetic 3D-3D and PnP batches, the BAL cameras, a summary and a PNG.
 
     Returns the figures printed, for the tests and the README.
@@ -849,7 +849,8 @@ def main(batch: int = 200, n: int = 100, seed: int = 0) -> dict[str, Any]:
     for start in (90.0, 179.0):
         R0 = rotate_about_axis(rng, clean["R"], start)
         (R, t, info), seconds = _timed(fit, clean["P"], clean["Q"], R0)
-        diff = _angle_deg(R, R_closed).max()
+        final = _angle_deg(R, R_closed)
+        diff = final.max()
         summary[f"rigid_{start:.0f}_vs_closed_deg"] = diff
         print(
             f"  start {start:5.1f} deg: {np.mean(info.success):.0%} converged, "
@@ -883,7 +884,8 @@ def main(batch: int = 200, n: int = 100, seed: int = 0) -> dict[str, Any]:
     summary.update(outlier_closed_median_deg=np.median(err_closed))
     summary.update(outlier_huber_max_deg=err_huber.max(), outlier_cauchy_max_deg=err_cauchy.max())
 
-    # Error against the closed form after each re-centring (one inner LM solve each).
+    # Error against the closed form after each re-centring (one inner LM solve each,
+    # without the final Gauss-Newton polish; ``final`` is the full fit from 179 degrees).
     step = jax.jit(lambda P, Q, R, t: fit_rigid(P, Q, R, t, max_outer=1, polish=0))
     R = rotate_about_axis(rng, clean["R"], 179.0)
     t = clean["Q"].mean(1) - np.einsum("bij,bj->bi", R, clean["P"].mean(1))
@@ -919,9 +921,10 @@ def main(batch: int = 200, n: int = 100, seed: int = 0) -> dict[str, Any]:
     ok = np.asarray(info.success)
     e = _angle_deg(R, pnp["R"])
     summary["pnp_behind_wrong_success"] = int((ok & (e > 5)).sum())
+    good = f", all within {e[ok].max():.2f} deg of the truth" if ok.any() else ""
     print(
-        f"  all points behind the camera at the start: {ok.sum()} succeeded "
-        f"(all within {e[ok].max() if ok.any() else 0:.2f} deg), {(~ok).sum()} reported failed"
+        f"  all points behind the camera at the start: {ok.sum()} succeeded{good}, "
+        f"{(~ok).sum()} reported failed"
     )
 
     # --- Real data: BAL ----------------------------------------------------------------
@@ -954,6 +957,15 @@ def main(batch: int = 200, n: int = 100, seed: int = 0) -> dict[str, Any]:
     it = np.arange(len(history))
     ax.semilogy(it, np.median(history, axis=1), "o-", label="median")
     ax.semilogy(it, history.max(axis=1), "s--", label="max")
+    final = np.maximum(final, 1e-16)
+    ax.semilogy([it[-1] + 1] * 2, [np.median(final), final.max()], "k*", ms=10)
+    ax.annotate(
+        "fit_rigid\n(+ Gauss-Newton polish)",
+        (it[-1] + 1, final.max()),
+        fontsize=8,
+        xytext=(-95, 25),
+        textcoords="offset points",
+    )
     ax.set_xlabel("re-centrings (inner Levenberg-Marquardt solves of <= 10 steps)")
     ax.set_ylabel("angle to the closed form (deg)")
     ax.set_title(f"3D-3D from 179 deg, {batch} problems")
