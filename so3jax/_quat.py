@@ -238,6 +238,10 @@ def identity(shape: Sequence[int] = (), dtype: DTypeLike | None = None) -> Array
 
     Returns:
         Quaternions, shape (*shape, 4).
+
+    Example:
+        >>> print(so3.quat.identity())
+        [1. 0. 0. 0.]
     """
     dtype = jnp.dtype(dtype) if dtype is not None else default_float()
     one = jnp.asarray([1.0, 0.0, 0.0, 0.0], dtype=dtype)
@@ -260,6 +264,11 @@ def multiply(p: ArrayLike, q: ArrayLike) -> Array:
     References:
         Solà 2017, "Quaternion kinematics for the error-state Kalman filter",
         arXiv:1711.02508, Eq. (12).
+
+    Example:
+        >>> i, j = jnp.array([0.0, 1.0, 0.0, 0.0]), jnp.array([0.0, 0.0, 1.0, 0.0])
+        >>> print(so3.quat.multiply(i, j), so3.quat.multiply(j, i))  # ij = k, ji = -k
+        [0. 0. 0. 1.] [ 0.  0.  0. -1.]
     """
     (p, q), dtype = prepare("quat.multiply", ("p", p, (4,)), ("q", q, (4,)))
     return multiply_raw(p, q).astype(dtype)
@@ -273,6 +282,10 @@ def conjugate(q: ArrayLike) -> Array:
 
     Returns:
         q*, shape (..., 4).
+
+    Example:
+        >>> print(so3.quat.conjugate(jnp.array([1.0, 2.0, 3.0, 4.0])))
+        [ 1. -2. -3. -4.]
     """
     (q,), dtype = prepare("quat.conjugate", ("q", q, (4,)))
     return conjugate_raw(q).astype(dtype)
@@ -286,6 +299,11 @@ def inverse(q: ArrayLike) -> Array:
 
     Returns:
         q^-1, shape (..., 4).
+
+    Example:
+        >>> q = jnp.array([1.0, 2.0, 3.0, 4.0])
+        >>> print(so3.quat.multiply(q, so3.quat.inverse(q)).round(4))
+        [1. 0. 0. 0.]
     """
     (q,), dtype = prepare("quat.inverse", ("q", q, (4,)))
     return (conjugate_raw(q) / jnp.sum(q * q, axis=-1, keepdims=True)).astype(dtype)
@@ -299,6 +317,10 @@ def norm(q: ArrayLike) -> Array:
 
     Returns:
         |q|, shape (...).
+
+    Example:
+        >>> print(so3.quat.norm(jnp.array([1.0, 2.0, 2.0, 4.0])))
+        5.0
     """
     (q,), dtype = prepare("quat.norm", ("q", q, (4,)))
     return _norm(q).astype(dtype)
@@ -312,6 +334,10 @@ def normalize(q: ArrayLike) -> Array:
 
     Returns:
         q / |q|, shape (..., 4).
+
+    Example:
+        >>> print(so3.quat.normalize(jnp.array([1.0, 2.0, 2.0, 4.0])))
+        [0.2 0.4 0.4 0.8]
     """
     (q,), dtype = prepare("quat.normalize", ("q", q, (4,)))
     return (q * jax.lax.rsqrt(jnp.sum(q * q, axis=-1, keepdims=True))).astype(dtype)
@@ -331,6 +357,10 @@ def exp(q: ArrayLike) -> Array:
 
     References:
         Solà 2017, arXiv:1711.02508, Eq. (46)-(47).
+
+    Example:
+        >>> print(so3.quat.exp(jnp.array([0.0, jnp.pi / 2, 0.0, 0.0])).round(4))  # e^(i pi/2) = i
+        [0. 1. 0. 0.]
     """
     (q,), dtype = prepare("quat.exp", ("q", q, (4,)))
     return exp_raw(q).astype(dtype)
@@ -351,6 +381,10 @@ def log(q: ArrayLike) -> Array:
 
     References:
         Solà 2017, arXiv:1711.02508, Eq. (52)-(53).
+
+    Example:
+        >>> print(so3.quat.log(jnp.array([0.0, 2.0, 0.0, 0.0])).round(4))  # ln 2 + i pi/2
+        [0.6931 1.5708 0.     0.    ]
     """
     (q,), dtype = prepare("quat.log", ("q", q, (4,)))
     return log_raw(q).astype(dtype)
@@ -372,6 +406,11 @@ def apply(q: ArrayLike, v: ArrayLike) -> Array:
 
     References:
         Solà 2017, arXiv:1711.02508, Eq. (107).
+
+    Example:
+        >>> q = so3.quat.from_rotvec(jnp.array([0.0, 0.0, jnp.pi / 2]))  # 90 degrees about z
+        >>> print(so3.quat.apply(q, jnp.array([1.0, 0.0, 0.0])).round(4))
+        [0. 1. 0.]
     """
     (q, v), dtype = prepare("quat.apply", ("q", q, (4,)), ("v", v, (3,)))
     return apply_raw(q, v).astype(dtype)
@@ -393,6 +432,12 @@ def to_matrix(q: ArrayLike) -> Array:
     References:
         Solà 2017, "Quaternion kinematics for the error-state Kalman filter",
         arXiv:1711.02508, Eq. (115).
+
+    Example:
+        >>> print(so3.quat.to_matrix(jnp.array([0.0, 0.0, 0.0, 2.0])))  # pi about z, |q| = 2
+        [[-1.  0.  0.]
+         [ 0. -1.  0.]
+         [ 0.  0.  1.]]
     """
     (q,), dtype = prepare("quat.to_matrix", ("q", q, (4,)))
     return to_matrix_raw(q).astype(dtype)
@@ -420,6 +465,11 @@ def from_matrix(R: ArrayLike) -> Array:
 
     References:
         Markley 2008, "Unit quaternion from rotation matrix", J. Guidance 31(2).
+
+    Example:
+        >>> R = jnp.diag(jnp.array([1.0, -1.0, -1.0]))  # 180 degrees about x: exact
+        >>> print(so3.quat.from_matrix(R))
+        [0. 1. 0. 0.]
     """
     (R,), dtype = prepare("quat.from_matrix", ("R", R, (3, 3)))
     return from_matrix_raw(R).astype(dtype)
@@ -435,6 +485,10 @@ def from_rotvec(w: ArrayLike) -> Array:
 
     Returns:
         Unit quaternions, shape (..., 4).
+
+    Example:
+        >>> print(so3.quat.from_rotvec(jnp.array([jnp.pi, 0.0, 0.0])).round(4))
+        [0. 1. 0. 0.]
     """
     (w,), dtype = prepare("quat.from_rotvec", ("w", w, (3,)))
     return from_rotvec_raw(w).astype(dtype)
@@ -452,6 +506,11 @@ def to_rotvec(q: ArrayLike) -> Array:
 
     Returns:
         Rotation vectors, shape (..., 3).
+
+    Example:
+        >>> q = jnp.array([-0.8, 0.0, 0.6, 0.0])  # w < 0: the shorter -q is used
+        >>> print(so3.quat.to_rotvec(q).round(4))
+        [ 0.     -1.287   0.    ]
     """
     (q,), dtype = prepare("quat.to_rotvec", ("q", q, (4,)))
     return to_rotvec_raw(q).astype(dtype)
@@ -468,6 +527,12 @@ def canonicalize(q: ArrayLike) -> Array:
 
     Returns:
         q or -q, shape (..., 4).
+
+    Example:
+        >>> q = jnp.array([[-1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0]])
+        >>> print(so3.quat.canonicalize(q))
+        [[1. 0. 0. 0.]
+         [0. 0. 1. 0.]]
     """
     (q,), dtype = prepare("quat.canonicalize", ("q", q, (4,)))
     return canonicalize_raw(q).astype(dtype)
@@ -481,6 +546,10 @@ def from_xyzw(q: ArrayLike) -> Array:
 
     Returns:
         Quaternions (w, x, y, z), shape (..., 4).
+
+    Example:
+        >>> print(so3.quat.from_xyzw(jnp.array([1.0, 2.0, 3.0, 4.0])))
+        [4. 1. 2. 3.]
     """
     (q,), dtype = prepare("quat.from_xyzw", ("q", q, (4,)))
     return jnp.concatenate([q[..., 3:], q[..., :3]], axis=-1).astype(dtype)
@@ -494,6 +563,10 @@ def to_xyzw(q: ArrayLike) -> Array:
 
     Returns:
         Quaternions (x, y, z, w), shape (..., 4).
+
+    Example:
+        >>> print(so3.quat.to_xyzw(jnp.array([4.0, 1.0, 2.0, 3.0])))
+        [1. 2. 3. 4.]
     """
     (q,), dtype = prepare("quat.to_xyzw", ("q", q, (4,)))
     return jnp.concatenate([q[..., 1:], q[..., :1]], axis=-1).astype(dtype)
@@ -519,6 +592,13 @@ def slerp(q0: ArrayLike, q1: ArrayLike, t: ArrayLike) -> Array:
 
     References:
         Shoemake 1985, "Animating rotation with quaternion curves", SIGGRAPH.
+
+    Example:
+        >>> q0 = so3.quat.identity()
+        >>> q1 = so3.quat.from_rotvec(jnp.array([0.0, 0.0, 1.0]))
+        >>> print(so3.quat.to_rotvec(so3.quat.slerp(q0, q1, jnp.array([0.5, 2.0]))).round(4))
+        [[0.  0.  0.5]
+         [0.  0.  2. ]]
     """
     (q0, q1, t), dtype = prepare("quat.slerp", ("q0", q0, (4,)), ("q1", q1, (4,)), ("t", t, ()))
     return slerp_raw(q0, q1, t).astype(dtype)
@@ -537,6 +617,11 @@ def distance(q0: ArrayLike, q1: ArrayLike) -> Array:
 
     Returns:
         Angles in radians, shape (broadcast(...)).
+
+    Example:
+        >>> q = so3.quat.from_rotvec(jnp.array([0.0, 1e-7, 0.0]))
+        >>> print((so3.quat.distance(q, -so3.quat.identity()) / 1e-7).round(4))  # sign-blind
+        1.0
     """
     (q0, q1), dtype = prepare("quat.distance", ("q0", q0, (4,)), ("q1", q1, (4,)))
     return distance_raw(q0, q1).astype(dtype)
@@ -558,6 +643,11 @@ def random(key: Array, shape: Sequence[int] = (), dtype: DTypeLike | None = None
 
     References:
         Shoemake 1992, "Uniform random rotations", Graphics Gems III.
+
+    Example:
+        >>> q = so3.quat.random(jax.random.key(0), (1000,))
+        >>> print(q.shape, bool(jnp.allclose(so3.quat.norm(q), 1.0, atol=1e-6)))
+        (1000, 4) True
     """
     dtype = jnp.dtype(dtype) if dtype is not None else default_float()
     return random_raw(key, tuple(shape), dtype).astype(dtype)
