@@ -344,13 +344,13 @@ def test_log_exp_derivatives_finite_and_identity_on_edge_corpus(dtype):
     assert_finite((fwd, rev, hess), "derivatives of log(exp(w))")
     theta = np.linalg.norm(np.asarray(w, np.float64), axis=-1)
     inside = theta < np.pi - 1e-7  # at pi itself log jumps from w to -w
-    atol = 1e-9 if dtype == np.float64 else 2e-2
+    atol = 1e-12 if dtype == np.float64 else 1e-5
     eye = np.broadcast_to(np.eye(3), fwd.shape)
     np.testing.assert_allclose(np.asarray(fwd)[inside], eye[inside], atol=atol)
     np.testing.assert_allclose(np.asarray(rev)[inside], eye[inside], atol=atol)
     # The Hessian of a linear map is 0.
     np.testing.assert_allclose(
-        np.asarray(hess)[inside], 0.0, atol=1e-6 if dtype == np.float64 else 1.0
+        np.asarray(hess)[inside], 0.0, atol=1e-11 if dtype == np.float64 else 1e-4
     )
 
 
@@ -363,7 +363,7 @@ def test_derivative_of_log_exp_along_axis_is_one(theta, dtype):
         return jnp.dot(so3.log(so3.exp(s * axis)), axis)
 
     slope = jax.grad(along)(jnp.asarray(theta, dtype))
-    assert abs(float(slope) - 1.0) <= (1e-9 if dtype == np.float64 else 1e-2)
+    assert abs(float(slope) - 1.0) <= (1e-13 if dtype == np.float64 else 1e-5)
 
 
 def test_all_jacobians_finite_on_edge_corpus(dtype):
