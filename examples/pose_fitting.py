@@ -426,8 +426,9 @@ def _batched(fn, batch: tuple[int, ...], args: tuple, core_ndims: tuple[int, ...
 
     Problems are vmapped in chunks of ``chunk`` (``lax.map(..., batch_size=chunk)``): the
     working set of a chunk stays in cache (measured here: 1000 problems of 100 points in
-    one vmap ran 3-4x slower per problem than 100), and a slow problem holds back only
-    its own chunk, since a vmapped while loop runs until its slowest member stops.
+    one vmap ran 3-4x slower per problem than chunks of 100, and chunks of 32 were
+    faster again), and a slow problem holds back only its own chunk, since a vmapped
+    while loop runs until its slowest member stops.
     """
     if batch == ():
         return fn(*args)
@@ -473,7 +474,7 @@ def fit_rigid(
     max_steps: int = 10,
     max_outer: int = 30,
     polish: int = 2,
-    chunk: int = 128,
+    chunk: int = 32,
 ) -> tuple[Array, Array, FitInfo]:
     r"""Rigid 3D-3D alignment: argmin over (R, t) of sum_i w_i rho(|R p_i + t - q_i|^2).
 
@@ -564,7 +565,7 @@ def fit_camera_pose(
     max_steps: int = 10,
     max_outer: int = 30,
     polish: int = 2,
-    chunk: int = 128,
+    chunk: int = 32,
 ) -> tuple[Array, Array, FitInfo]:
     r"""Camera pose from 2D-3D matches (PnP): argmin sum_i w_i rho(|pi(R X_i + t) - uv_i|^2).
 

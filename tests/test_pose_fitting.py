@@ -145,7 +145,7 @@ def test_rho_over_s_closed_forms_and_gradients(dtype, tol):
 
 @functools.cache
 def _rigid_data(outliers: float):
-    return pf.make_rigid_problems(np.random.default_rng(11), 40, 30, 0.01, outliers)
+    return pf.make_rigid_problems(np.random.default_rng(11), 32, 30, 0.01, outliers)
 
 
 # One jitted function per configuration, shared by the tests (compiling dominates).
@@ -167,7 +167,7 @@ def test_fit_rigid_matches_closed_form_float64(start):
     R0 = pf.rotate_about_axis(np.random.default_rng(12), d["R"], start)
     assert np.allclose(degrees(R0, d["R"]), start)
     R, t, info = _rigid(d["P"], d["Q"], R0, _ones(d))
-    assert R.dtype == np.float64 and R.shape == (40, 3, 3) and t.shape == (40, 3)
+    assert R.dtype == np.float64 and R.shape == (32, 3, 3) and t.shape == (32, 3)
     assert np.all(np.asarray(info.success))
     assert np.all(np.asarray(info.result == optx.RESULTS.successful))
     R_ref = kabsch(d["P"], d["Q"])
@@ -248,7 +248,7 @@ def test_fit_chunked_equals_one_vmap():
     d = _rigid_data(0.0)
     R0 = pf.rotate_about_axis(np.random.default_rng(17), d["R"], 90.0)
     one = _rigid(d["P"], d["Q"], R0, _ones(d))
-    chunked = jax.jit(functools.partial(pf.fit_rigid, chunk=16))(d["P"], d["Q"], R0)
+    chunked = jax.jit(functools.partial(pf.fit_rigid, chunk=8))(d["P"], d["Q"], R0)
     np.testing.assert_allclose(np.asarray(chunked[0]), np.asarray(one[0]), atol=1e-14, rtol=0)
     np.testing.assert_array_equal(np.asarray(chunked[2].steps), np.asarray(one[2].steps))
 
