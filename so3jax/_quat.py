@@ -29,6 +29,7 @@ from jax.typing import ArrayLike, DTypeLike
 
 from ._coeffs import atan_ratio, cos_from_sq, cos_half, sinc, sinc_half
 from ._numerics import broadcast_batch, compute_dtype, default_float, prepare
+from ._typing import Float, Real
 
 # ---------------------------------------------------------------------------
 # Raw kernels (no checks)
@@ -229,7 +230,7 @@ def random_raw(key: Array, shape: tuple[int, ...], dtype: DTypeLike) -> Array:
 # ---------------------------------------------------------------------------
 
 
-def identity(shape: Sequence[int] = (), dtype: DTypeLike | None = None) -> Array:
+def identity(shape: Sequence[int] = (), dtype: DTypeLike | None = None) -> Float[Array, "*shape 4"]:
     """The identity quaternion (1, 0, 0, 0), shape (*shape, 4).
 
     Args:
@@ -248,7 +249,9 @@ def identity(shape: Sequence[int] = (), dtype: DTypeLike | None = None) -> Array
     return jnp.broadcast_to(one, (*tuple(shape), 4))
 
 
-def multiply(p: ArrayLike, q: ArrayLike) -> Array:
+def multiply(
+    p: Real[ArrayLike, "*#batch 4"], q: Real[ArrayLike, "*#batch 4"]
+) -> Float[Array, "*batch 4"]:
     r"""Hamilton product.
 
     pq = (p0 q0 - p.q, p0 q + q0 p + p x q) for p = (p0, p), q = (q0, q), from
@@ -274,7 +277,7 @@ def multiply(p: ArrayLike, q: ArrayLike) -> Array:
     return multiply_raw(p, q).astype(dtype)
 
 
-def conjugate(q: ArrayLike) -> Array:
+def conjugate(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
     r"""Conjugate q* = (w, -v). (pq)* = q* p*; for a unit q it is the inverse rotation.
 
     Args:
@@ -291,7 +294,7 @@ def conjugate(q: ArrayLike) -> Array:
     return conjugate_raw(q).astype(dtype)
 
 
-def inverse(q: ArrayLike) -> Array:
+def inverse(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
     r"""Multiplicative inverse q^-1 = q* / |q|^2, so q q^-1 = q^-1 q = 1.
 
     Args:
@@ -309,7 +312,7 @@ def inverse(q: ArrayLike) -> Array:
     return (conjugate_raw(q) / jnp.sum(q * q, axis=-1, keepdims=True)).astype(dtype)
 
 
-def norm(q: ArrayLike) -> Array:
+def norm(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch"]:
     r"""Norm |q| = sqrt(q q*) = sqrt(w^2 + x^2 + y^2 + z^2); its gradient at q = 0 is 0.
 
     Args:
@@ -326,7 +329,7 @@ def norm(q: ArrayLike) -> Array:
     return _norm(q).astype(dtype)
 
 
-def normalize(q: ArrayLike) -> Array:
+def normalize(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
     r"""Unit quaternion q / |q| (the same rotation). Zero gives NaN.
 
     Args:
@@ -343,7 +346,7 @@ def normalize(q: ArrayLike) -> Array:
     return (q * jax.lax.rsqrt(jnp.sum(q * q, axis=-1, keepdims=True))).astype(dtype)
 
 
-def exp(q: ArrayLike) -> Array:
+def exp(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
     r"""Quaternion exponential exp(q) = sum_n q^n / n!.
 
     exp(a + v) = e^a (cos|v|, sin|v| v / |v|). Smooth at v = 0 (Taylor branch of
@@ -366,7 +369,7 @@ def exp(q: ArrayLike) -> Array:
     return exp_raw(q).astype(dtype)
 
 
-def log(q: ArrayLike) -> Array:
+def log(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
     r"""Principal quaternion logarithm, the inverse of ``exp`` with |vector part| in [0, pi].
 
     log(q) = (ln|q|, atan2(|v|, w) v / |v|) for q = (w, v) != 0, computed without
@@ -390,7 +393,9 @@ def log(q: ArrayLike) -> Array:
     return log_raw(q).astype(dtype)
 
 
-def apply(q: ArrayLike, v: ArrayLike) -> Array:
+def apply(
+    q: Real[ArrayLike, "*#batch 4"], v: Real[ArrayLike, "*#batch 3"]
+) -> Float[Array, "*batch 3"]:
     r"""Rotate vectors: L_q(v) = q v q* for a unit q, i.e. ``to_matrix(q) @ v``.
 
     Computed as v + w t + u x t with t = (2 / |q|^2) u x v, q = (w, u): the seed's
@@ -416,7 +421,7 @@ def apply(q: ArrayLike, v: ArrayLike) -> Array:
     return apply_raw(q, v).astype(dtype)
 
 
-def to_matrix(q: ArrayLike) -> Array:
+def to_matrix(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 3 3"]:
     r"""Rotation matrix of a quaternion.
 
     R(q) = I + (2 / |q|^2) (w [v]x + [v]x^2), q = (w, v). For a unit quaternion this is
@@ -443,7 +448,7 @@ def to_matrix(q: ArrayLike) -> Array:
     return to_matrix_raw(q).astype(dtype)
 
 
-def from_matrix(R: ArrayLike) -> Array:
+def from_matrix(R: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 4"]:
     r"""Unit quaternion of a rotation matrix, with w >= 0.
 
     Branchless Shepperd (1978) / Markley (2008): the four candidates 4 q_k q are the
@@ -475,7 +480,7 @@ def from_matrix(R: ArrayLike) -> Array:
     return from_matrix_raw(R).astype(dtype)
 
 
-def from_rotvec(w: ArrayLike) -> Array:
+def from_rotvec(w: Real[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 4"]:
     r"""Unit quaternion of a rotation vector: exp of the pure quaternion w/2.
 
     q = (cos(t/2), sin(t/2) w / t), t = |w|; smooth at w = 0 (Taylor branch).
@@ -494,7 +499,7 @@ def from_rotvec(w: ArrayLike) -> Array:
     return from_rotvec_raw(w).astype(dtype)
 
 
-def to_rotvec(q: ArrayLike) -> Array:
+def to_rotvec(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 3"]:
     r"""Rotation vector of a quaternion, with norm in [0, pi]: 2 vec(log(q / |q|)).
 
     w = 2 atan2(|v|, |q_w|) sign(q_w) v / |v|: the shorter of q and -q, computed
@@ -516,7 +521,7 @@ def to_rotvec(q: ArrayLike) -> Array:
     return to_rotvec_raw(q).astype(dtype)
 
 
-def canonicalize(q: ArrayLike) -> Array:
+def canonicalize(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
     r"""The representative of {q, -q} with w >= 0.
 
     When w = 0 the first non-zero of x, y, z is made positive (scipy's
@@ -538,7 +543,7 @@ def canonicalize(q: ArrayLike) -> Array:
     return canonicalize_raw(q).astype(dtype)
 
 
-def from_xyzw(q: ArrayLike) -> Array:
+def from_xyzw(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
     r"""Scalar-last (x, y, z, w) (scipy's default, ROS, Eigen storage) to (w, x, y, z).
 
     Args:
@@ -555,7 +560,7 @@ def from_xyzw(q: ArrayLike) -> Array:
     return jnp.concatenate([q[..., 3:], q[..., :3]], axis=-1).astype(dtype)
 
 
-def to_xyzw(q: ArrayLike) -> Array:
+def to_xyzw(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
     r"""(w, x, y, z) to scalar-last (x, y, z, w) (scipy's default, ROS, Eigen storage).
 
     Args:
@@ -572,7 +577,11 @@ def to_xyzw(q: ArrayLike) -> Array:
     return jnp.concatenate([q[..., 1:], q[..., :1]], axis=-1).astype(dtype)
 
 
-def slerp(q0: ArrayLike, q1: ArrayLike, t: ArrayLike) -> Array:
+def slerp(
+    q0: Real[ArrayLike, "*#batch 4"],
+    q1: Real[ArrayLike, "*#batch 4"],
+    t: Real[ArrayLike, "*#batch"],
+) -> Float[Array, "*batch 4"]:
     r"""Spherical linear interpolation on the shorter arc.
 
     slerp(q0, q1, t) = q0 (q0* q1)^t with q1 replaced by -q1 when q0.q1 < 0; with
@@ -604,7 +613,9 @@ def slerp(q0: ArrayLike, q1: ArrayLike, t: ArrayLike) -> Array:
     return slerp_raw(q0, q1, t).astype(dtype)
 
 
-def distance(q0: ArrayLike, q1: ArrayLike) -> Array:
+def distance(
+    q0: Real[ArrayLike, "*#batch 4"], q1: Real[ArrayLike, "*#batch 4"]
+) -> Float[Array, "*batch"]:
     r"""Angle of the rotation between two quaternions, in [0, pi].
 
     theta = 2 atan2(|v|, |c|) with (c, v) = q0* q1: blind to the sign (and scale) of
@@ -627,7 +638,9 @@ def distance(q0: ArrayLike, q1: ArrayLike) -> Array:
     return distance_raw(q0, q1).astype(dtype)
 
 
-def random(key: Array, shape: Sequence[int] = (), dtype: DTypeLike | None = None) -> Array:
+def random(
+    key: Array, shape: Sequence[int] = (), dtype: DTypeLike | None = None
+) -> Float[Array, "*shape 4"]:
     r"""Haar-uniform random unit quaternions (Shoemake 1992), reproducible from ``key``.
 
     q = (sqrt(1 - u1) cos(2 pi u2), sqrt(1 - u1) sin(2 pi u2),

@@ -9,6 +9,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy import stats
+from scipy.spatial.transform import Rotation, Slerp
+
+import so3jax as so3
+
 from helpers import (
     BATCH_SHAPES,
     assert_finite,
@@ -20,10 +25,6 @@ from helpers import (
     random_unit_vectors,
     rng,
 )
-from scipy import stats
-from scipy.spatial.transform import Rotation, Slerp
-
-import so3jax as so3
 
 Q = so3.quat
 
