@@ -139,7 +139,7 @@ def test_geodesic_median_beats_the_means_with_outliers():
     errors = {
         name: np.degrees(rotation_angle_error(JIT[name](R, np.ones((3, 100))), C)) for name in JIT
     }
-    # Measured: chordal 3.2-4.6 deg, geodesic 8.5-15 deg, median 0.6-1.1 deg.
+    # Measured: chordal 3.8-4.2 deg, geodesic 7.5-13 deg, median 0.7-1.3 deg.
     assert np.all(errors["geodesic_median"] < errors["chordal_mean"])
     assert np.all(errors["geodesic_median"] < errors["geodesic_mean"])
     assert np.all(errors["geodesic_median"] < 2.0)
