@@ -46,6 +46,14 @@ def timed(fn, *args, **kwargs):
     return out, time.perf_counter() - start
 
 
+def timed_cpu(fn, *args, **kwargs):
+    """Wall and CPU time of this process (the CPU time is steadier on a shared machine)."""
+    start, cpu = time.perf_counter(), time.process_time()
+    out = fn(*args, **kwargs)
+    jax.block_until_ready(out)
+    return out, time.perf_counter() - start, time.process_time() - cpu
+
+
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
@@ -77,7 +85,7 @@ def sphere2500(run_shonan: bool) -> None:
 
     args = (graph.edges, graph.R_rel, graph.num_nodes)
     (R, info), t_first = timed(ra.average_rotations, *args, cost="chordal")
-    (R, info), t = timed(ra.average_rotations, *args, cost="chordal")
+    (R, info), t, cpu = timed_cpu(ra.average_rotations, *args, cost="chordal")
     (R0, _), t_init = timed(ra.average_rotations, *args, refine=False)
     # (name, rotations, solve time, compile time)
     rows = [
@@ -95,9 +103,10 @@ def sphere2500(run_shonan: bool) -> None:
         params = gtsam.ShonanAveragingParameters3(gtsam.LevenbergMarquardtParams.CeresDefaults())
         shonan = gtsam.ShonanAveraging3(path, params)
         initial = shonan.initializeRandomly()
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         result, _ = shonan.run(initial, 3, 10)
         t_s = time.perf_counter() - start
+        cpu_s = time.process_time() - start_cpu
         R_s = np.stack([result.atRot3(k).matrix() for k in sorted(result.keys())])
         rows.append(("gtsam ShonanAveraging3", R_s, t_s, None))
 
@@ -121,20 +130,23 @@ def sphere2500(run_shonan: bool) -> None:
     if shonan is not None:
         ours, best = costs["so3jax chordal init + GN"], costs["gtsam ShonanAveraging3"]
         print(f"relative chordal-cost gap (so3jax - Shonan) / Shonan: {(ours - best) / best:+.2e}")
-        print(f"speed-up over Shonan (solve, compile apart): {rows[-1][2] / rows[1][2]:.1f}x")
+        print(
+            f"speed-up over Shonan (solve, compile apart): {rows[-1][2] / rows[1][2]:.1f}x wall,"
+            f" {cpu_s / cpu:.1f}x CPU time ({cpu_s:.2f} s / {cpu:.2f} s)"
+        )
 
 
 def scaling(sizes) -> None:
     print("\nscaling: synthetic graphs, mean degree 10, 5 deg noise, geodesic cost, float64")
     print(
-        f"{'nodes':>8s} {'edges':>8s} {'solve s':>8s} {'compile s':>9s} {'CG':>5s} "
+        f"{'nodes':>8s} {'edges':>8s} {'solve s':>8s} {'CPU s':>7s} {'compile s':>9s} {'CG':>5s} "
         f"{'GN':>8s} {'median err':>10s} {'XLA MB':>8s} {'peak RSS MB':>11s}"
     )
     for n in sizes:
         data = ra.synthetic_graph(n, degree=10, noise_deg=5.0, seed=n)
         args = (data["edges"], data["R_rel"], n)
         (R, info), t_first = timed(ra.average_rotations, *args)
-        (R, info), t = timed(ra.average_rotations, *args)
+        (R, info), t, cpu = timed_cpu(ra.average_rotations, *args)
         err = ra.evaluate(R, data["R_true"])
         # Buffers XLA allocates for the two compiled stages (arguments, outputs, temporaries).
         e, Rr = jnp.asarray(data["edges"]), jnp.asarray(data["R_rel"])
@@ -151,7 +163,8 @@ def scaling(sizes) -> None:
             for c in (c1, c2)
         )
         print(
-            f"{n:8d} {len(data['edges']):8d} {t:8.2f} {t_first - t:9.2f} {info['cg_steps']:5d} "
+            f"{n:8d} {len(data['edges']):8d} {t:8.2f} {cpu:7.2f} {t_first - t:9.2f} "
+            f"{info['cg_steps']:5d} "
             f"{str(info['steps']):>8s} {err['median_deg']:10.3f} {mb:8.1f} {peak_rss_mb():11.0f}"
         )
 

@@ -153,7 +153,7 @@ def geodesic_residual_plain(w_i: Array, w_j: Array, A: Array, R_k: Array) -> Arr
     return so3.log(_bmm(_bmm(_t(R_k), so3.exp(-w_i)), _bmm(A, so3.exp(w_j))))
 
 
-@partial(jax.custom_jvp)
+@jax.custom_jvp
 def geodesic_residual(w_i: Array, w_j: Array, A: Array, R_k: Array) -> Array:
     r"""Geodesic edge residual around the linearisation point R0.
 
@@ -213,7 +213,7 @@ def chordal_residual_plain(w_i: Array, w_j: Array, A: Array, R_k: Array) -> Arra
     return _SQRT8 * q[..., 1:]
 
 
-@partial(jax.custom_jvp)
+@jax.custom_jvp
 def chordal_residual(w_i: Array, w_j: Array, A: Array, R_k: Array) -> Array:
     r"""Chordal edge residual in tangent form, r = 2 sqrt(2) vec(q(E)).
 
@@ -392,7 +392,7 @@ def _pad_and_shard(edges, R_rel, weights, mesh):
         weights = jnp.concatenate([weights, jnp.zeros((pad,), weights.dtype)])
     sharding = NamedSharding(mesh, PartitionSpec(axis))
     put = partial(jax.device_put, device=sharding)
-    return put(edges), put(R_rel), put(weights), m
+    return put(edges), put(R_rel), put(weights)
 
 
 def average_rotations(
@@ -435,7 +435,8 @@ def average_rotations(
     increments R_i <- R_i exp(d_i), re-centred after every solve. With ``robust`` the
     outer loop is IRLS: weights w_k rho'(a_k)/a_k from the current angles a_k, first
     ``l1_iterations`` of the L1 kernel (if ``l1_init``), then ``irls_iterations`` of
-    the chosen kernel, stopping when no rotation moves more than ``irls_tol``.
+    the chosen kernel, each stage ending when no rotation moves more than ``irls_tol``
+    (radians) in a solve.
 
     Gauge: R[0] = I (node 0 is the anchor). Nodes without edges are left at I.
 
@@ -450,7 +451,8 @@ def average_rotations(
         l1_init: start the robust stage with L1 iterations (Chatterjee-Govindu).
         cost: "geodesic" or "chordal" residuals in stage 2.
         refine: run stage 2 (False: chordal initialisation only).
-        max_outer: re-centred solves in the non-robust case.
+        max_outer: re-centred solves in the non-robust case (the loop stops at the first
+            solve whose Gauss-Newton iteration ends on its tolerances).
         max_steps: Gauss-Newton steps per solve.
         rtol, atol: Gauss-Newton tolerances (default 1e-8 float64, 1e-5 float32).
         init_rtol: stage-1 CG tolerance, ||residual|| <= init_rtol ||rhs|| (default
@@ -505,7 +507,7 @@ def average_rotations(
     irls_tol = (1e-5 if single else 1e-7) if irls_tol is None else irls_tol
     base_w = jnp.ones((m,), dtype) if weights is None else jnp.asarray(weights).astype(dtype)
     if mesh is not None:
-        edges, R_rel, base_w, _ = _pad_and_shard(edges, R_rel, base_w, mesh)
+        edges, R_rel, base_w = _pad_and_shard(edges, R_rel, base_w, mesh)
         info_devices = sorted(d.id for d in R_rel.sharding.device_set)
     else:
         info_devices = sorted(d.id for d in R_rel.devices())
@@ -528,47 +530,32 @@ def average_rotations(
     results, steps = [], []
     w = base_w
     if refine:
+        # Stages of (kernel, at most this many re-centred solves); each stage ends early
+        # once a solve moves no rotation by more than irls_tol.
         if robust is None:
-            schedule = [None] * max_outer
+            stages = [(None, max_outer)]
         else:
-            schedule = ["l1"] * l1_iterations if l1_init and robust != "l1" else []
-            schedule += [robust] * irls_iterations
+            stages = [("l1", l1_iterations)] if l1_init and robust != "l1" else []
+            stages += [(robust, irls_iterations)]
         floor = 1e-3 if single else 1e-6
-        previous = None
-        for kernel in schedule:
-            if kernel != previous:
-                stage_start = True
-            previous = kernel
-            if robust is not None:
-                angle = _angles_jit(R, edges, R_rel)
-                w = base_w * _weights_jit(angle, kernel, robust_scale, floor)
-            R_new, result, n_steps = _refine_solve(
-                R,
-                edges,
-                R_rel,
-                w,
-                free,
-                cost,
-                rtol,
-                atol,
-                max_steps,
-                cg_rtol,
-                0.0,
-                cg_max_steps,
-            )
-            moved = float(jnp.max(so3.distance(R_new, R)))
-            R = R_new
-            results.append(int(result))
-            steps.append(int(n_steps))
-            costs.append(tuple(float(c) for c in _costs_jit(R, edges, R_rel, base_w)))
-            if callback is not None:
-                callback(len(results), R)
-            if robust is None and moved < irls_tol:
-                break  # the re-centred solve did not move: converged
-            if robust is not None and moved < irls_tol and not stage_start:
-                if kernel == robust:
-                    break
-            stage_start = False
+        for kernel, iterations in stages:
+            for _ in range(iterations):
+                if robust is not None:
+                    angle = _angles_jit(R, edges, R_rel)
+                    w = base_w * _weights_jit(angle, kernel, robust_scale, floor)
+                R_new, result, n_steps = _refine_solve(
+                    R, edges, R_rel, w, free, cost, rtol, atol, max_steps,
+                    cg_rtol, 0.0, cg_max_steps,
+                )  # fmt: skip
+                moved = float(jnp.max(so3.distance(R_new, R)))
+                R = R_new
+                results.append(int(result))
+                steps.append(int(n_steps))
+                costs.append(tuple(float(c) for c in _costs_jit(R, edges, R_rel, base_w)))
+                if callback is not None:
+                    callback(len(results), R)
+                if moved < irls_tol or (kernel is None and int(result) == 0):
+                    break  # converged: no move, or Gauss-Newton met its tolerances
     geo, chordal = costs[-1]
     info.update(
         costs=costs,

@@ -380,7 +380,7 @@ def test_sharded_solve_matches_single_device(tmp_path):
     data = ra.synthetic_graph(N, degree=DEGREE, noise_deg=3.0, outlier_fraction=0.1, seed=10)
     assert len(data["edges"]) % 4 != 0  # the sharded solve pads the edge arrays
     # Both stages and the IRLS loop (Cauchy weights, no L1 start, 3 re-weightings).
-    kw = dict(robust="cauchy", l1_init=False, irls_iterations=3)
+    kw = dict(robust="cauchy", l1_init=False, irls_iterations=3, irls_tol=0.0)
     R1, info1 = ra.average_rotations(data["edges"], data["R_rel"], N, **kw)
     np.savez(tmp_path / "graph.npz", edges=data["edges"], R_rel=data["R_rel"])
     code = SHARDED.format(
