@@ -27,7 +27,17 @@ the reference, R0 <- exp(w) R0, t0 <- t0 + dt, and a fresh solve starts from w =
 where the Jacobian is exact again. A ``lax.while_loop`` repeats this until the
 re-centring step falls below a tolerance. (The fixed points are right either way:
 the wrong Jacobian differs from the true one by the invertible factor J_l(w), so
-J^T r = 0 at the same points; only the path to them suffers.)
+J^T r = 0 at the same points; only the path to them suffers.) Measured by
+benchmarks/bench_pose_fitting.py on 3D-3D problems from 179 degrees: re-centred, all
+200 agree with the closed form to 2e-12 degrees after 36 steps (median); one solve
+without re-centring, none does after 300 steps (worst 79 degrees off).
+
+Two more details make it robust and exact. The trust-region step size (1 / damping)
+is carried from one inner solve to the next, so that re-centring does not reset the
+damping. And Levenberg-Marquardt accepts steps by comparing costs, which rounding blurs
+within ~sqrt(eps) of the minimum, so converged problems get two final Gauss-Newton
+steps from w = 0 (``polish``): 3D-3D fits then agree with Kabsch to ~1e-12 degrees
+in float64 instead of ~1e-8.
 
 Robust losses rho(s) of the squared residual norm s (Huber, Cauchy, with a scale c)
 enter as a reweighted residual r sqrt(rho(s) / s), whose sum of squares is the robust
