@@ -39,7 +39,7 @@ def to_scipy(R: Real[ArrayLike, "*batch 3 3"]) -> Rotation:
         A ``scipy.spatial.transform.Rotation`` of shape (...) (a single rotation for
         shape (3, 3)), in float64.
 
-    Example:
+    Examples:
         >>> rot = so3.to_scipy(so3.rz(0.5))
         >>> print(rot.as_rotvec().round(4))
         [0.  0.  0.5]
@@ -64,7 +64,7 @@ def from_scipy(rotation: Rotation, dtype: DTypeLike | None = None) -> Float[Arra
     Returns:
         Rotation matrices, shape (..., 3, 3) ((3, 3) for a single rotation).
 
-    Example:
+    Examples:
         >>> from scipy.spatial.transform import Rotation
         >>> R = so3.from_scipy(Rotation.from_euler("z", 90, degrees=True))
         >>> print(so3.apply(R, jnp.array([1.0, 0.0, 0.0])).round(4))
@@ -88,7 +88,7 @@ def to_jaxlie(R: Real[ArrayLike, "*batch 3 3"]) -> jaxlie.SO3:
     Returns:
         A ``jaxlie.SO3`` whose ``wxyz`` has shape (..., 4) and R's floating dtype.
 
-    Example:
+    Examples:
         >>> T = so3.to_jaxlie(so3.rx(jnp.pi / 2))
         >>> print(T.wxyz.round(4))
         [0.7071 0.7071 0.     0.    ]
@@ -111,7 +111,7 @@ def from_jaxlie(rotation: Any) -> Float[Array, "*batch 3 3"]:
     Returns:
         Rotation matrices, shape (..., 3, 3), in the dtype of ``wxyz``.
 
-    Example:
+    Examples:
         >>> import jaxlie
         >>> R = so3.from_jaxlie(jaxlie.SO3.from_z_radians(jnp.pi / 2))
         >>> print(R.round(4))

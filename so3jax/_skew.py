@@ -7,6 +7,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from ._numerics import prepare
+from ._typing import Float, Real
 
 
 def hat_raw(w: Array) -> Array:
@@ -30,7 +31,7 @@ def cross(a: Array, b: Array) -> Array:
     return jnp.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
 
 
-def hat(w: ArrayLike) -> Array:
+def hat(w: Real[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
     r"""The cross-product matrix [w]x, so that hat(w) @ v = w x v.
 
     [w]x = [[0, -w_z, w_y], [w_z, 0, -w_x], [-w_y, w_x, 0]].
@@ -43,12 +44,18 @@ def hat(w: ArrayLike) -> Array:
 
     References:
         Solà et al. 2018, arXiv:1812.01537, Eq. (9).
+
+    Examples:
+        >>> print(so3.hat(jnp.array([1.0, 2.0, 3.0])))
+        [[ 0. -3.  2.]
+         [ 3.  0. -1.]
+         [-2.  1.  0.]]
     """
     (w,), dtype = prepare("hat", ("w", w, (3,)))
     return hat_raw(w).astype(dtype)
 
 
-def vee(W: ArrayLike) -> Array:
+def vee(W: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3"]:
     r"""The inverse of ``hat``: the vector w with hat(w) = W for skew-symmetric W.
 
     For a general square matrix it returns the vector of its skew-symmetric part,
@@ -60,6 +67,10 @@ def vee(W: ArrayLike) -> Array:
 
     Returns:
         Vectors, shape (..., 3).
+
+    Examples:
+        >>> print(so3.vee(so3.hat(jnp.array([1.0, 2.0, 3.0]))))
+        [1. 2. 3.]
     """
     (W,), dtype = prepare("vee", ("W", W, (3, 3)))
     w = 0.5 * jnp.stack(

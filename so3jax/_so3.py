@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 from jax import Array
-from jax.typing import ArrayLike
+from jax.typing import ArrayLike, DTypeLike
 
 from ._coeffs import (
     jacobian_inverse_coeff,
@@ -33,6 +33,7 @@ from ._numerics import (
 )
 from ._quat import from_matrix_raw, random_raw, to_matrix_raw, to_rotvec_raw
 from ._skew import hat_raw
+from ._typing import Bool, Float, Real
 
 # ---------------------------------------------------------------------------
 # Raw kernels shared with other modules (prepared inputs, no checks)
@@ -110,7 +111,7 @@ def right_jacobian_inverse_raw(w: Array) -> Array:
 # ---------------------------------------------------------------------------
 
 
-def exp(w: ArrayLike) -> Array:
+def exp(w: Real[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
     r"""Exponential map so(3) -> SO(3) (Rodrigues' formula).
 
     exp([w]x) = I + sin(t)/t [w]x + (1 - cos t)/t^2 [w]x^2, t = |w|; written
@@ -125,12 +126,19 @@ def exp(w: ArrayLike) -> Array:
 
     References:
         Solà et al. 2018, arXiv:1812.01537, Eq. (77).
+
+    Examples:
+        >>> R = so3.exp(jnp.array([0.0, 0.0, jnp.pi / 2]))  # 90 degrees about z
+        >>> print(R.round(4))
+        [[ 0. -1.  0.]
+         [ 1.  0.  0.]
+         [ 0.  0.  1.]]
     """
     (w,), dtype = prepare("exp", ("w", w, (3,)))
     return exp_raw(w).astype(dtype)
 
 
-def log(R: ArrayLike) -> Array:
+def log(R: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3"]:
     r"""Logarithm map SO(3) -> so(3), as a rotation vector with norm in [0, pi].
 
     Computes vee(logm(R)). The rotation is converted to a unit quaternion (w, v) by the
@@ -147,24 +155,50 @@ def log(R: ArrayLike) -> Array:
 
     References:
         Solà et al. 2018, arXiv:1812.01537, Eq. (78); Markley 2008.
+
+    Examples:
+        >>> print(so3.log(so3.rz(0.5)).round(4))
+        [0.  0.  0.5]
+
+        The gradient is finite at the identity (log(exp(w)) = w, so it is all ones):
+
+        >>> print(jax.grad(lambda w: so3.log(so3.exp(w)).sum())(jnp.zeros(3)))
+        [1. 1. 1.]
     """
     (R,), dtype = prepare("log", ("R", R, (3, 3)))
     return log_raw(R).astype(dtype)
 
 
-def identity(shape: Sequence[int] = (), dtype=None) -> Array:
-    """Identity rotations, shape (*shape, 3, 3), of ``dtype`` (default: JAX's default float)."""
+def identity(
+    shape: Sequence[int] = (), dtype: DTypeLike | None = None
+) -> Float[Array, "*batch 3 3"]:
+    """Identity rotations, shape (*shape, 3, 3), of ``dtype`` (default: JAX's default float).
+
+    Examples:
+        >>> so3.identity((2,)).shape
+        (2, 3, 3)
+    """
     dtype = jnp.dtype(dtype) if dtype is not None else default_float()
     return jnp.broadcast_to(jnp.eye(3, dtype=dtype), (*tuple(shape), 3, 3))
 
 
-def inverse(R: ArrayLike) -> Array:
-    """Inverse rotation R^-1 = R^T, shape (..., 3, 3)."""
+def inverse(R: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
+    """Inverse rotation R^-1 = R^T, shape (..., 3, 3).
+
+    Examples:
+        >>> R = so3.rx(0.3)
+        >>> print(so3.compose(so3.inverse(R), R).round(4))
+        [[1. 0. 0.]
+         [0. 1. 0.]
+         [0. 0. 1.]]
+    """
     (R,), dtype = prepare("inverse", ("R", R, (3, 3)))
     return transpose(R).astype(dtype)
 
 
-def compose(R1: ArrayLike, R2: ArrayLike) -> Array:
+def compose(
+    R1: Real[ArrayLike, "*#batch 3 3"], R2: Real[ArrayLike, "*#batch 3 3"]
+) -> Float[Array, "*#batch 3 3"]:
     """Composition R1 @ R2 (apply R2 first), broadcasting the leading axes.
 
     Args:
@@ -172,12 +206,19 @@ def compose(R1: ArrayLike, R2: ArrayLike) -> Array:
 
     Returns:
         R1 R2, shape (broadcast(...), 3, 3).
+
+    Examples:
+        >>> R = so3.compose(so3.rz(0.2), so3.rz(0.3))
+        >>> print(so3.log(R).round(4))
+        [0.  0.  0.5]
     """
     (R1, R2), dtype = prepare("compose", ("R1", R1, (3, 3)), ("R2", R2, (3, 3)))
     return matmul_raw(R1, R2).astype(dtype)
 
 
-def apply(R: ArrayLike, v: ArrayLike) -> Array:
+def apply(
+    R: Real[ArrayLike, "*#batch 3 3"], v: Real[ArrayLike, "*#batch 3"]
+) -> Float[Array, "*#batch 3"]:
     """Rotate vectors: R @ v (active rotation of column vectors).
 
     Args:
@@ -186,18 +227,29 @@ def apply(R: ArrayLike, v: ArrayLike) -> Array:
 
     Returns:
         R v, shape (broadcast(...), 3).
+
+    Examples:
+        >>> print(so3.apply(so3.rz(jnp.pi / 2), jnp.array([1.0, 0.0, 0.0])).round(4))
+        [0. 1. 0.]
     """
     (R, v), dtype = prepare("apply", ("R", R, (3, 3)), ("v", v, (3,)))
     return matvec_raw(R, v).astype(dtype)
 
 
-def between(R1: ArrayLike, R2: ArrayLike) -> Array:
-    """Relative rotation R1^T R2 (so that R1 @ between(R1, R2) = R2), shape (..., 3, 3)."""
+def between(
+    R1: Real[ArrayLike, "*#batch 3 3"], R2: Real[ArrayLike, "*#batch 3 3"]
+) -> Float[Array, "*#batch 3 3"]:
+    """Relative rotation R1^T R2 (so that R1 @ between(R1, R2) = R2), shape (..., 3, 3).
+
+    Examples:
+        >>> print(so3.log(so3.between(so3.rz(0.2), so3.rz(0.5))).round(4))
+        [0.  0.  0.3]
+    """
     (R1, R2), dtype = prepare("between", ("R1", R1, (3, 3)), ("R2", R2, (3, 3)))
     return matmul_raw(transpose(R1), R2).astype(dtype)
 
 
-def adjoint(R: ArrayLike) -> Array:
+def adjoint(R: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
     r"""Adjoint matrix of SO(3): Ad_R = R, since R [w]x R^T = [R w]x.
 
     Moves a tangent vector from the right to the left: R exp(w) = exp(Ad_R w) R.
@@ -210,36 +262,74 @@ def adjoint(R: ArrayLike) -> Array:
 
     References:
         Solà et al. 2018, arXiv:1812.01537, Eq. (139).
+
+    Examples:
+        >>> R, w = so3.rx(0.4), jnp.array([0.1, 0.2, 0.3])
+        >>> right = so3.compose(R, so3.exp(w))
+        >>> left = so3.compose(so3.exp(so3.adjoint(R) @ w), R)
+        >>> print(jnp.allclose(right, left, atol=1e-6))
+        True
     """
     (R,), dtype = prepare("adjoint", ("R", R, (3, 3)))
     return R.astype(dtype)
 
 
-def rplus(R: ArrayLike, d: ArrayLike) -> Array:
-    """Right plus: R exp(d), d in the local (body) frame. Shapes (..., 3, 3), (..., 3)."""
+def rplus(
+    R: Real[ArrayLike, "*#batch 3 3"], d: Real[ArrayLike, "*#batch 3"]
+) -> Float[Array, "*#batch 3 3"]:
+    """Right plus: R exp(d), d in the local (body) frame. Shapes (..., 3, 3), (..., 3).
+
+    Examples:
+        >>> R, d = so3.rx(0.5), jnp.array([0.1, -0.2, 0.3])
+        >>> print(so3.rminus(so3.rplus(R, d), R).round(4))
+        [ 0.1 -0.2  0.3]
+    """
     (R, d), dtype = prepare("rplus", ("R", R, (3, 3)), ("d", d, (3,)))
     return matmul_raw(R, exp_raw(d)).astype(dtype)
 
 
-def rminus(R1: ArrayLike, R2: ArrayLike) -> Array:
-    """Right minus: log(R2^T R1), so that rplus(R2, rminus(R1, R2)) = R1. Shape (..., 3)."""
+def rminus(
+    R1: Real[ArrayLike, "*#batch 3 3"], R2: Real[ArrayLike, "*#batch 3 3"]
+) -> Float[Array, "*#batch 3"]:
+    """Right minus: log(R2^T R1), so that rplus(R2, rminus(R1, R2)) = R1. Shape (..., 3).
+
+    Examples:
+        >>> print(so3.rminus(so3.rz(0.5), so3.rz(0.2)).round(4))
+        [0.  0.  0.3]
+    """
     (R1, R2), dtype = prepare("rminus", ("R1", R1, (3, 3)), ("R2", R2, (3, 3)))
     return log_raw(matmul_raw(transpose(R2), R1)).astype(dtype)
 
 
-def lplus(R: ArrayLike, d: ArrayLike) -> Array:
-    """Left plus: exp(d) R, d in the global (world) frame. Shapes (..., 3, 3), (..., 3)."""
+def lplus(
+    R: Real[ArrayLike, "*#batch 3 3"], d: Real[ArrayLike, "*#batch 3"]
+) -> Float[Array, "*#batch 3 3"]:
+    """Left plus: exp(d) R, d in the global (world) frame. Shapes (..., 3, 3), (..., 3).
+
+    Examples:
+        >>> R, d = so3.rx(0.5), jnp.array([0.1, -0.2, 0.3])
+        >>> print(so3.lminus(so3.lplus(R, d), R).round(4))
+        [ 0.1 -0.2  0.3]
+    """
     (R, d), dtype = prepare("lplus", ("R", R, (3, 3)), ("d", d, (3,)))
     return matmul_raw(exp_raw(d), R).astype(dtype)
 
 
-def lminus(R1: ArrayLike, R2: ArrayLike) -> Array:
-    """Left minus: log(R1 R2^T), so that lplus(R2, lminus(R1, R2)) = R1. Shape (..., 3)."""
+def lminus(
+    R1: Real[ArrayLike, "*#batch 3 3"], R2: Real[ArrayLike, "*#batch 3 3"]
+) -> Float[Array, "*#batch 3"]:
+    """Left minus: log(R1 R2^T), so that lplus(R2, lminus(R1, R2)) = R1. Shape (..., 3).
+
+    Examples:
+        >>> R1, R2 = so3.rx(0.5), so3.ry(0.3)
+        >>> print(jnp.allclose(so3.lplus(R2, so3.lminus(R1, R2)), R1, atol=1e-6))
+        True
+    """
     (R1, R2), dtype = prepare("lminus", ("R1", R1, (3, 3)), ("R2", R2, (3, 3)))
     return log_raw(matmul_raw(R1, transpose(R2))).astype(dtype)
 
 
-def right_jacobian(w: ArrayLike) -> Array:
+def right_jacobian(w: Real[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
     r"""Right Jacobian of SO(3).
 
     exp(w + d) ≈ exp(w) exp(J_r(w) d) for small d;
@@ -253,12 +343,19 @@ def right_jacobian(w: ArrayLike) -> Array:
 
     References:
         Solà et al. 2018, arXiv:1812.01537, Eq. (143).
+
+    Examples:
+        >>> w, d = jnp.array([0.3, -0.2, 0.5]), jnp.array([1e-3, 2e-3, -1e-3])
+        >>> lhs = so3.exp(w + d)
+        >>> rhs = so3.compose(so3.exp(w), so3.exp(so3.right_jacobian(w) @ d))
+        >>> print(bool(jnp.abs(lhs - rhs).max() < 1e-5))  # error O(|d|^2)
+        True
     """
     (w,), dtype = prepare("right_jacobian", ("w", w, (3,)))
     return right_jacobian_raw(w).astype(dtype)
 
 
-def left_jacobian(w: ArrayLike) -> Array:
+def left_jacobian(w: Real[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
     r"""Left Jacobian of SO(3).
 
     exp(w + d) ≈ exp(J_l(w) d) exp(w) for small d;
@@ -273,12 +370,19 @@ def left_jacobian(w: ArrayLike) -> Array:
 
     References:
         Solà et al. 2018, arXiv:1812.01537, Eq. (145).
+
+    Examples:
+        >>> w, d = jnp.array([0.3, -0.2, 0.5]), jnp.array([1e-3, 2e-3, -1e-3])
+        >>> lhs = so3.exp(w + d)
+        >>> rhs = so3.compose(so3.exp(so3.left_jacobian(w) @ d), so3.exp(w))
+        >>> print(bool(jnp.abs(lhs - rhs).max() < 1e-5))  # error O(|d|^2)
+        True
     """
     (w,), dtype = prepare("left_jacobian", ("w", w, (3,)))
     return right_jacobian_raw(-w).astype(dtype)
 
 
-def right_jacobian_inverse(w: ArrayLike) -> Array:
+def right_jacobian_inverse(w: Real[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
     r"""Inverse of the right Jacobian of SO(3).
 
     log(exp(w) exp(d)) ≈ w + J_r^-1(w) d for small d;
@@ -293,12 +397,19 @@ def right_jacobian_inverse(w: ArrayLike) -> Array:
 
     References:
         Solà et al. 2018, arXiv:1812.01537, Eq. (144).
+
+    Examples:
+        >>> w = jnp.array([0.3, -0.2, 0.5])
+        >>> print((so3.right_jacobian_inverse(w) @ so3.right_jacobian(w)).round(4))
+        [[1. 0. 0.]
+         [0. 1. 0.]
+         [0. 0. 1.]]
     """
     (w,), dtype = prepare("right_jacobian_inverse", ("w", w, (3,)))
     return right_jacobian_inverse_raw(w).astype(dtype)
 
 
-def left_jacobian_inverse(w: ArrayLike) -> Array:
+def left_jacobian_inverse(w: Real[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
     r"""Inverse of the left Jacobian of SO(3).
 
     log(exp(d) exp(w)) ≈ w + J_l^-1(w) d for small d;
@@ -312,12 +423,21 @@ def left_jacobian_inverse(w: ArrayLike) -> Array:
 
     References:
         Solà et al. 2018, arXiv:1812.01537, Eq. (146).
+
+    Examples:
+        >>> w = jnp.array([0.3, -0.2, 0.5])
+        >>> print((so3.left_jacobian_inverse(w) @ so3.left_jacobian(w)).round(4))
+        [[1. 0. 0.]
+         [0. 1. 0.]
+         [0. 0. 1.]]
     """
     (w,), dtype = prepare("left_jacobian_inverse", ("w", w, (3,)))
     return right_jacobian_inverse_raw(-w).astype(dtype)
 
 
-def apply_jacobian(R: ArrayLike, v: ArrayLike) -> Array:
+def apply_jacobian(
+    R: Real[ArrayLike, "*#batch 3 3"], v: Real[ArrayLike, "*#batch 3"]
+) -> Float[Array, "*#batch 3 3"]:
     r"""The linearised rotation Jacobian: d/dd apply(lplus(R, d), v) at d = 0.
 
     exp(d) R v ≈ R v + d x (R v), so the Jacobian is -[R v]x. At R = I this is the
@@ -329,12 +449,20 @@ def apply_jacobian(R: ArrayLike, v: ArrayLike) -> Array:
 
     Returns:
         -hat(R v), shape (broadcast(...), 3, 3).
+
+    Examples:
+        >>> print(so3.apply_jacobian(so3.identity(), jnp.array([1.0, 0.0, 0.0])))
+        [[ 0.  0.  0.]
+         [ 0.  0.  1.]
+         [ 0. -1.  0.]]
     """
     (R, v), dtype = prepare("apply_jacobian", ("R", R, (3, 3)), ("v", v, (3,)))
     return (-hat_raw(matvec_raw(R, v))).astype(dtype)
 
 
-def distance(R1: ArrayLike, R2: ArrayLike) -> Array:
+def distance(
+    R1: Real[ArrayLike, "*#batch 3 3"], R2: Real[ArrayLike, "*#batch 3 3"]
+) -> Float[Array, "*#batch"]:
     r"""Geodesic distance: the angle of R1^T R2, in [0, pi].
 
     theta = 2 atan2(|v|, |w|) with (w, v) the quaternion of R1^T R2: accurate for tiny
@@ -346,6 +474,10 @@ def distance(R1: ArrayLike, R2: ArrayLike) -> Array:
 
     Returns:
         Angles in radians, shape (broadcast(...)).
+
+    Examples:
+        >>> print(so3.distance(so3.rx(0.1), so3.rx(0.4)).round(4))
+        0.3
     """
     (R1, R2), dtype = prepare("distance", ("R1", R1, (3, 3)), ("R2", R2, (3, 3)))
     q = from_matrix_raw(matmul_raw(transpose(R1), R2))
@@ -353,7 +485,11 @@ def distance(R1: ArrayLike, R2: ArrayLike) -> Array:
     return angle.astype(dtype)
 
 
-def slerp(R1: ArrayLike, R2: ArrayLike, t: ArrayLike) -> Array:
+def slerp(
+    R1: Real[ArrayLike, "*#batch 3 3"],
+    R2: Real[ArrayLike, "*#batch 3 3"],
+    t: Real[ArrayLike, "*#batch"],
+) -> Float[Array, "*#batch 3 3"]:
     r"""Geodesic interpolation R1 exp(t log(R1^T R2)).
 
     t = 0 gives R1, t = 1 gives R2, other t (also outside [0, 1]) extrapolate along
@@ -366,6 +502,11 @@ def slerp(R1: ArrayLike, R2: ArrayLike, t: ArrayLike) -> Array:
 
     Returns:
         Rotation matrices, shape (broadcast(...), 3, 3).
+
+    Examples:
+        >>> R = so3.slerp(so3.identity(), so3.rz(1.0), 0.25)
+        >>> print(so3.log(R).round(4))
+        [0.   0.   0.25]
     """
     (R1, R2, t), dtype = prepare("slerp", ("R1", R1, (3, 3)), ("R2", R2, (3, 3)), ("t", t, ()))
     w = log_raw(matmul_raw(transpose(R1), R2))
@@ -385,22 +526,47 @@ def _axis_rotation(fn: str, a: ArrayLike, axis: int) -> Array:
     return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2).astype(dtype)
 
 
-def rx(angle: ArrayLike) -> Array:
-    """Counter-clockwise rotation about x: [[1, 0, 0], [0, c, -s], [0, s, c]], shape (..., 3, 3)."""
+def rx(angle: Real[ArrayLike, "*batch"]) -> Float[Array, "*batch 3 3"]:
+    """Counter-clockwise rotation about x: [[1, 0, 0], [0, c, -s], [0, s, c]], shape (..., 3, 3).
+
+    Examples:
+        >>> print(so3.rx(jnp.pi / 2).round(4))
+        [[ 1.  0.  0.]
+         [ 0.  0. -1.]
+         [ 0.  1.  0.]]
+    """
     return _axis_rotation("rx", angle, 0)
 
 
-def ry(angle: ArrayLike) -> Array:
-    """Counter-clockwise rotation about y: [[c, 0, s], [0, 1, 0], [-s, 0, c]], shape (..., 3, 3)."""
+def ry(angle: Real[ArrayLike, "*batch"]) -> Float[Array, "*batch 3 3"]:
+    """Counter-clockwise rotation about y: [[c, 0, s], [0, 1, 0], [-s, 0, c]], shape (..., 3, 3).
+
+    Examples:
+        >>> print(so3.ry(jnp.pi / 2).round(4))
+        [[ 0.  0.  1.]
+         [ 0.  1.  0.]
+         [-1.  0.  0.]]
+    """
     return _axis_rotation("ry", angle, 1)
 
 
-def rz(angle: ArrayLike) -> Array:
-    """Counter-clockwise rotation about z: [[c, -s, 0], [s, c, 0], [0, 0, 1]], shape (..., 3, 3)."""
+def rz(angle: Real[ArrayLike, "*batch"]) -> Float[Array, "*batch 3 3"]:
+    """Counter-clockwise rotation about z: [[c, -s, 0], [s, c, 0], [0, 0, 1]], shape (..., 3, 3).
+
+    Examples:
+        >>> print(so3.rz(jnp.pi / 2).round(4))
+        [[ 0. -1.  0.]
+         [ 1.  0.  0.]
+         [ 0.  0.  1.]]
+        >>> so3.rz(jnp.array([0.1, 0.2, 0.3])).shape
+        (3, 3, 3)
+    """
     return _axis_rotation("rz", angle, 2)
 
 
-def from_axis_angle(axis: ArrayLike, angle: ArrayLike) -> Array:
+def from_axis_angle(
+    axis: Real[ArrayLike, "*#batch 3"], angle: Real[ArrayLike, "*#batch"]
+) -> Float[Array, "*#batch 3 3"]:
     r"""Rotation by ``angle`` about ``axis``: exp(angle * axis / |axis|).
 
     The axis is normalised here; a zero axis gives the identity.
@@ -411,6 +577,11 @@ def from_axis_angle(axis: ArrayLike, angle: ArrayLike) -> Array:
 
     Returns:
         Rotation matrices, shape (broadcast(...), 3, 3).
+
+    Examples:
+        >>> R = so3.from_axis_angle(jnp.array([0.0, 0.0, 2.0]), jnp.pi / 2)
+        >>> print(so3.apply(R, jnp.array([1.0, 0.0, 0.0])).round(4))
+        [0. 1. 0.]
     """
     (axis, angle), dtype = prepare("from_axis_angle", ("axis", axis, (3,)), ("angle", angle, ()))
     norm = safe_norm(axis, keepdims=True)
@@ -419,7 +590,9 @@ def from_axis_angle(axis: ArrayLike, angle: ArrayLike) -> Array:
     return exp_raw(angle[..., None] * unit).astype(dtype)
 
 
-def to_axis_angle(R: ArrayLike) -> tuple[Array, Array]:
+def to_axis_angle(
+    R: Real[ArrayLike, "*batch 3 3"],
+) -> tuple[Float[Array, "*batch 3"], Float[Array, "*batch"]]:
     r"""Unit axis and angle in [0, pi] of a rotation, from the quaternion (w, v) of R.
 
     angle = 2 atan2(|v|, w) (w >= 0), axis = v / |v|. At the identity the axis is
@@ -430,6 +603,11 @@ def to_axis_angle(R: ArrayLike) -> tuple[Array, Array]:
 
     Returns:
         (axis, angle): shapes (..., 3) and (...).
+
+    Examples:
+        >>> axis, angle = so3.to_axis_angle(so3.ry(0.7))
+        >>> print(axis.round(4), angle.round(4))
+        [0. 1. 0.] 0.7
     """
     (R,), dtype = prepare("to_axis_angle", ("R", R, (3, 3)))
     q = from_matrix_raw(R)
@@ -471,7 +649,7 @@ def _project_jvp(primals, tangents):
     return R, jnp.einsum("...ij,...jk,...kl->...il", U, A, Vt)
 
 
-def project(M: ArrayLike) -> Array:
+def project(M: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
     r"""Nearest rotation in the Frobenius norm (the 9D representation's mapping).
 
     With the SVD M = U S V^T: R = U diag(1, 1, det(U V^T)) V^T, the orthogonal
@@ -488,12 +666,20 @@ def project(M: ArrayLike) -> Array:
     References:
         Levinson et al. 2020, "An analysis of SVD for deep rotation estimation",
         NeurIPS; Higham 1986 (polar decomposition).
+
+    Examples:
+        >>> print(so3.log(so3.project(2.0 * so3.rz(0.3))).round(4))
+        [0.  0.  0.3]
+        >>> print(so3.is_rotation(so3.project(so3.rz(0.3) + 0.01)))
+        True
     """
     (M,), dtype = prepare("project", ("M", M, (3, 3)))
     return _project_raw(M).astype(dtype)
 
 
-def is_rotation(R: ArrayLike, atol: float | None = None) -> Array:
+def is_rotation(
+    R: Real[ArrayLike, "*batch 3 3"], atol: float | None = None
+) -> Bool[Array, "*batch"]:
     r"""Whether R is a rotation: max |R^T R - I| <= atol and |det R - 1| <= atol.
 
     Traceable (returns a boolean array; works under jit). NaN gives False.
@@ -504,6 +690,10 @@ def is_rotation(R: ArrayLike, atol: float | None = None) -> Array:
 
     Returns:
         Booleans, shape (...).
+
+    Examples:
+        >>> print(so3.is_rotation(so3.rx(0.3)), so3.is_rotation(2.0 * so3.rx(0.3)))
+        True False
     """
     R = jnp.asarray(R)
     check_shape("is_rotation", "R", R, (3, 3))
@@ -517,7 +707,9 @@ def is_rotation(R: ArrayLike, atol: float | None = None) -> Array:
     return orth & (jnp.abs(det - 1.0) <= tol)
 
 
-def random(key: Array, shape: Sequence[int] = (), dtype=None) -> Array:
+def random(
+    key: Array, shape: Sequence[int] = (), dtype: DTypeLike | None = None
+) -> Float[Array, "*batch 3 3"]:
     r"""Haar-uniform random rotations, reproducible from ``key``.
 
     Shoemake's uniform unit quaternions mapped to matrices.
@@ -532,6 +724,11 @@ def random(key: Array, shape: Sequence[int] = (), dtype=None) -> Array:
 
     References:
         Shoemake 1992, "Uniform random rotations", Graphics Gems III.
+
+    Examples:
+        >>> R = so3.random(jax.random.key(0), (4,))
+        >>> print(R.shape, bool(so3.is_rotation(R).all()))
+        (4, 3, 3) True
     """
     dtype = jnp.dtype(dtype) if dtype is not None else default_float()
     q = random_raw(key, tuple(shape), dtype)

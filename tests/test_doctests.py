@@ -15,6 +15,7 @@ import importlib
 import inspect
 import pkgutil
 import re
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -22,6 +23,9 @@ import numpy as np
 import pytest
 
 import so3jax
+
+DOCS = Path(__file__).resolve().parent.parent / "docs"
+PAGES = sorted(p.name for p in DOCS.glob("*.md")) if DOCS.is_dir() else []
 
 MODULES = sorted(["so3jax"] + [f"so3jax.{m.name}" for m in pkgutil.iter_modules(so3jax.__path__)])
 
@@ -76,6 +80,21 @@ def test_doctests(module_name, x64):
     assert failed == 0, report
 
 
+@pytest.mark.parametrize("x64", [False, True], ids=["x64-off", "x64-on"])
+@pytest.mark.parametrize("page", PAGES)
+def test_doc_pages(page, x64):
+    """The ``>>>`` examples of the documentation pages (docs/*.md), run the same way."""
+    # Code fences end an example's expected output.
+    text = re.sub(r"^\s*```.*$", "", (DOCS / page).read_text(), flags=re.M)
+    test = doctest.DocTestParser().get_doctest(text, _globs(), page, str(DOCS / page), 0)
+    flags = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE
+    runner = doctest.DocTestRunner(checker=NumericChecker(), optionflags=flags)
+    report: list[str] = []
+    with jax.enable_x64(x64):
+        runner.run(test, out=report.append)
+    assert runner.summarize(verbose=False).failed == 0, "".join(report)
+
+
 def _public_functions() -> dict[str, object]:
     """Every public function: so3jax.NAME, so3jax.quat.NAME, so3jax.euler.NAME."""
     out = {}
@@ -92,7 +111,6 @@ def _public_functions() -> dict[str, object]:
 
 # Modules whose examples are still to be written.
 PENDING_MODULES: set[str] = {
-    "so3jax._quat",
     "so3jax._euler",
     "so3jax._sixd",
     "so3jax._mean",
