@@ -6,6 +6,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+import so3jax as so3
+
 from helpers import (
     BATCH_SHAPES,
     as_jnp,
@@ -17,11 +23,6 @@ from helpers import (
     rng,
     rotation_angle_error,
 )
-from hypothesis import given, settings
-from hypothesis import strategies as st
-from scipy.spatial.transform import Rotation
-
-import so3jax as so3
 
 PROPER = ["zxz", "xyx", "yzy", "zyz", "xzx", "yxy"]
 TAIT_BRYAN = ["xyz", "yzx", "zxy", "xzy", "zyx", "yxz"]

@@ -6,6 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
+import so3jax as so3
+
 from helpers import (
     BATCH_SHAPES,
     as_jnp,
@@ -15,8 +18,6 @@ from helpers import (
     random_rotations,
     rng,
 )
-
-import so3jax as so3
 
 
 def qr_reference(x: np.ndarray) -> np.ndarray:
