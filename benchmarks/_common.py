@@ -97,27 +97,27 @@ def race(
 def copy_bound_fn(out_shape: Sequence[int]) -> Callable:
     """A kernel that reads every input byte once and writes an output of ``out_shape``.
 
-    The inputs, flattened per batch element to columns, are folded into the output's
-    columns with one add each (output column j = sum of input columns c = j mod m, or a
-    copy of column j mod K when the output is wider than the input): the least work any
-    elementwise kernel with these inputs and this output must do. Written, like the
-    library's kernels, as a stack of components, so XLA fuses it into one loop.
+    Each input, flattened per batch element to k columns, is cut into blocks of the
+    output's m columns (the last block, or an input narrower than m, zero-padded) and
+    the blocks are summed: one add per input element, the least work any kernel with
+    these inputs and this output must do. Slices, pads and adds of (n, m) arrays fuse
+    into one vectorised loop.
     """
     out_shape = tuple(out_shape)
+    m = int(np.prod(out_shape[1:])) if len(out_shape) > 1 else 1
 
     def bound(*xs):
         n = xs[0].shape[0]
-        flat = [x.reshape(n, -1) for x in xs]
-        cols = [x[:, i] for x in flat for i in range(x.shape[1])]
-        m = int(np.prod(out_shape[1:])) if len(out_shape) > 1 else 1
-        outs = []
-        for j in range(m):
-            picked = cols[j::m] if len(cols) > m else [cols[j % len(cols)]]
-            acc = picked[0]
-            for c in picked[1:]:
-                acc = acc + c
-            outs.append(acc)
-        return jnp.stack(outs, axis=-1).reshape(out_shape)
+        acc = None
+        for x in xs:
+            x = x.reshape(n, -1)
+            k = x.shape[1]
+            for start in range(0, k, m):
+                block = x[:, start : start + m]
+                if block.shape[1] < m:
+                    block = jnp.pad(block, ((0, 0), (0, m - block.shape[1])))
+                acc = block if acc is None else acc + block
+        return acc.reshape(out_shape)
 
     return bound
 

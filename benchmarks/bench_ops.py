@@ -378,10 +378,14 @@ def chain_steps(use_jaxlie: bool) -> dict[str, list[tuple[str, Callable, tuple[s
     return steps
 
 
-def run_chains(batch, chain_len, scan_len, repeats, use_jaxlie, dtype=np.float32) -> list[dict]:
+def run_chains(
+    batch, chain_len, scan_len, repeats, use_jaxlie, ops=None, dtype=np.float32
+) -> list[dict]:
     data = {k: jnp.asarray(x.astype(dtype)) for k, x in make_inputs(batch, seed=3).items()}
     rows = []
     for op, contenders in chain_steps(use_jaxlie).items():
+        if ops is not None and op not in ops:
+            continue
         race_in = []
         for name, step, names in contenders:
             args = tuple(data[a] for a in names)
@@ -616,6 +620,9 @@ def main(argv: list[str] | None = None) -> dict:
     if args.quick:
         args.sizes, args.dtypes, args.repeats = "100", "float32", 2
         args.chain_batch, args.chain_len, args.scan_len, args.grad_batch = 100, 4, 20, 100
+        chain_ops = ["compose"]
+    else:
+        chain_ops = None
     sizes = [int(float(s)) for s in args.sizes.split(",")]
     dtypes = [np.dtype(d) for d in args.dtypes.split(",")]
     use_jaxlie, use_scipy = jaxlie is not None and not args.no_jaxlie, not args.no_scipy
@@ -628,7 +635,7 @@ def main(argv: list[str] | None = None) -> dict:
     chains, grads = [], []
     if not args.skip_chains:
         chains = run_chains(
-            args.chain_batch, args.chain_len, args.scan_len, args.repeats, use_jaxlie
+            args.chain_batch, args.chain_len, args.scan_len, args.repeats, use_jaxlie, chain_ops
         )
         grads = run_grad(args.grad_batch, args.repeats, use_jaxlie)
     result = {
