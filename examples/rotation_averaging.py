@@ -136,7 +136,7 @@ def _chordal_init(
     R = so3.project(X)
     # Isolated nodes have no information: leave them at the identity.
     R = jnp.where(free3 + (jnp.arange(num_nodes) == 0)[:, None, None] > 0, R, eye)
-    return R, sol.result._value, sol.stats["num_steps"]
+    return R, sol.result == lx.RESULTS.successful, sol.stats["num_steps"]
 
 
 # ---------------------------------------------------------------------------
@@ -351,7 +351,7 @@ def _refine_solve(
     )
     sol = optx.least_squares(fn, solver, y0, fixed, max_steps=max_steps, throw=False)
     R = so3.rplus(R0, increments(sol.value))
-    return R, sol.result._value, sol.stats["num_steps"]
+    return R, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
 
 
 def _kernel_weights(angle: Array, robust: str | None, scale: float, floor: float) -> Array:
@@ -469,10 +469,10 @@ def average_rotations(
 
     Returns:
         R, (n, 3, 3) absolute rotations with R[0] = I, and ``info``: ``R_chordal``
-        (stage-1 estimate), ``cg_result``/``cg_steps`` (stage-1 CG), ``costs`` (a list
+        (stage-1 estimate), ``cg_converged``/``cg_steps`` (stage-1 CG), ``costs`` (a list
         of (geodesic, chordal) costs with the given weights, one per outer iteration,
-        the first at the initialisation), ``results`` and ``steps`` (optimistix result
-        code, 0 = successful, and Gauss-Newton steps per solve), ``iterations``,
+        the first at the initialisation), ``converged`` and ``steps`` (whether optimistix
+        reported success, and the Gauss-Newton steps, per solve), ``iterations``,
         ``weights`` (the final IRLS weights, (m,)), ``cost`` and ``chordal_cost``
         (final values), ``edge_devices`` (ids of the devices holding the edges).
 
@@ -517,17 +517,17 @@ def average_rotations(
 
     info: dict[str, Any] = {}
     if R_init is None:
-        R, cg_result, cg_steps = _chordal_init(
+        R, cg_converged, cg_steps = _chordal_init(
             edges, R_rel, base_w, num_nodes, init_rtol, 0.0, cg_max_steps
         )
-        info["cg_result"], info["cg_steps"] = int(cg_result), int(cg_steps)
+        info["cg_converged"], info["cg_steps"] = bool(cg_converged), int(cg_steps)
     else:
         R = jnp.asarray(R_init).astype(dtype)
     info["R_chordal"] = R
     costs = [tuple(float(c) for c in _costs_jit(R, edges, R_rel, base_w))]
     if callback is not None:
         callback(0, R)
-    results, steps = [], []
+    converged, steps = [], []
     w = base_w
     if refine:
         # Stages of (kernel, at most this many re-centred solves); each stage ends early
@@ -543,25 +543,25 @@ def average_rotations(
                 if robust is not None:
                     angle = _angles_jit(R, edges, R_rel)
                     w = base_w * _weights_jit(angle, kernel, robust_scale, floor)
-                R_new, result, n_steps = _refine_solve(
+                R_new, success, n_steps = _refine_solve(
                     R, edges, R_rel, w, free, cost, rtol, atol, max_steps,
                     cg_rtol, 0.0, cg_max_steps,
                 )  # fmt: skip
                 moved = float(jnp.max(so3.distance(R_new, R)))
                 R = R_new
-                results.append(int(result))
+                converged.append(bool(success))
                 steps.append(int(n_steps))
                 costs.append(tuple(float(c) for c in _costs_jit(R, edges, R_rel, base_w)))
                 if callback is not None:
-                    callback(len(results), R)
-                if moved < irls_tol or (kernel is None and int(result) == 0):
+                    callback(len(converged), R)
+                if moved < irls_tol or (kernel is None and converged[-1]):
                     break  # converged: no move, or Gauss-Newton met its tolerances
     geo, chordal = costs[-1]
     info.update(
         costs=costs,
-        results=results,
+        converged=converged,
         steps=steps,
-        iterations=len(results),
+        iterations=len(converged),
         weights=w[:m],
         edge_devices=info_devices,
         cost=geo,

@@ -18,8 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import BATCH_SHAPES, assert_finite, check_transforms, random_rotations
 from scipy.spatial.transform import Rotation
+
+from helpers import BATCH_SHAPES, assert_finite, check_transforms, random_rotations
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "rotation_averaging.py"
 
@@ -142,7 +143,7 @@ def test_noise_free_graph_recovered_by_chordal_init(dtype):
     data = ra.synthetic_graph(N, degree=DEGREE, noise_deg=0.0, seed=4)
     R, info = ra.average_rotations(data["edges"], data["R_rel"].astype(dtype), N, refine=False)
     assert R.dtype == dtype and R.shape == (N, 3, 3)
-    assert info["cg_result"] == 0
+    assert info["cg_converged"]
     err = _gauge_free_error(R, data["R_true"])
     assert err.max() < (1e-10 if dtype == np.float64 else 2e-5), err.max()
     np.testing.assert_array_equal(np.asarray(R[0]), np.eye(3))  # the gauge
@@ -169,7 +170,7 @@ def test_refinement_is_a_stationary_point(cost):
     data = ra.synthetic_graph(N, degree=DEGREE, noise_deg=3.0, seed=5)
     edges, R_rel = jnp.asarray(data["edges"]), jnp.asarray(data["R_rel"])
     R, info = ra.average_rotations(edges, R_rel, N, cost=cost)
-    assert all(r == 0 for r in info["results"])
+    assert all(info["converged"])
     g_init = np.linalg.norm(_cost_gradient(info["R_chordal"], edges, R_rel, cost)[1:])
     g = np.linalg.norm(_cost_gradient(R, edges, R_rel, cost)[1:])  # node 0 is held fixed
     assert g < 1e-8 * max(g_init, 1.0), (g, g_init)
