@@ -16,6 +16,7 @@ from ._numerics import broadcast_batch, eps, prepare
 from ._quat import to_matrix_raw
 from ._skew import cross
 from ._so3 import _project_raw, matvec_raw, transpose
+from ._typing import Float, Real
 
 # ---------------------------------------------------------------------------
 # Shared checks for reductions over a sample axis
@@ -148,7 +149,11 @@ def align_vectors_raw(a: Array, b: Array, w: Array) -> tuple[Array, Array]:
 # ---------------------------------------------------------------------------
 
 
-def align_vectors(a: ArrayLike, b: ArrayLike, weights: ArrayLike | None = None) -> Array:
+def align_vectors(
+    a: Real[ArrayLike, "*#batch n 3"],
+    b: Real[ArrayLike, "*#batch n 3"],
+    weights: Real[ArrayLike, "*#batch n"] | None = None,
+) -> Float[Array, "*#batch 3 3"]:
     r"""The rotation best aligning b to a (Kabsch; Wahba's problem).
 
     R = argmin over SO(3) of sum_i w_i |a_i - R b_i|^2 = argmax tr(R^T H) with
@@ -179,6 +184,12 @@ def align_vectors(a: ArrayLike, b: ArrayLike, weights: ArrayLike | None = None) 
     References:
         Kabsch 1976, Acta Cryst. A32; Wahba 1965, SIAM Review 7(3);
         Markley 1988, J. Astronaut. Sci. 36(3).
+
+    Examples:
+        >>> b = jnp.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+        >>> a = so3.apply(so3.rz(0.5), b)
+        >>> print(so3.log(so3.align_vectors(a, b)).round(4))
+        [0.  0.  0.5]
     """
     a, b, w, dtype = _prepare_pairs("align_vectors", a, b, weights)
     R, _ = align_vectors_raw(a, b, w)
@@ -186,8 +197,10 @@ def align_vectors(a: ArrayLike, b: ArrayLike, weights: ArrayLike | None = None) 
 
 
 def align_vectors_rmsd(
-    a: ArrayLike, b: ArrayLike, weights: ArrayLike | None = None
-) -> tuple[Array, Array]:
+    a: Real[ArrayLike, "*#batch n 3"],
+    b: Real[ArrayLike, "*#batch n 3"],
+    weights: Real[ArrayLike, "*#batch n"] | None = None,
+) -> tuple[Float[Array, "*#batch 3 3"], Float[Array, "*#batch"]]:
     r"""``align_vectors`` and its weighted root-mean-square residual.
 
     rmsd = sqrt(sum_i w_i |a_i - R b_i|^2 / sum_i w_i), computed from the residuals
@@ -201,6 +214,13 @@ def align_vectors_rmsd(
 
     Returns:
         (R, rmsd): shapes (..., 3, 3) and (...).
+
+    Examples:
+        >>> b = jnp.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+        >>> a = jnp.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]) * 2.0  # rz(pi/2), then scaled
+        >>> R, rmsd = so3.align_vectors_rmsd(a, b)
+        >>> print(so3.log(R).round(4), rmsd.round(4))
+        [0.     0.     1.5708] 1.0
     """
     a, b, w, dtype = _prepare_pairs("align_vectors_rmsd", a, b, weights)
     R, rmsd = align_vectors_raw(a, b, w)
@@ -208,8 +228,11 @@ def align_vectors_rmsd(
 
 
 def umeyama(
-    a: ArrayLike, b: ArrayLike, weights: ArrayLike | None = None, with_scale: bool = True
-) -> tuple[Array, Array, Array]:
+    a: Real[ArrayLike, "*#batch n 3"],
+    b: Real[ArrayLike, "*#batch n 3"],
+    weights: Real[ArrayLike, "*#batch n"] | None = None,
+    with_scale: bool = True,
+) -> tuple[Float[Array, "*#batch"], Float[Array, "*#batch 3 3"], Float[Array, "*#batch 3"]]:
     r"""The similarity (s, R, t) best mapping points b onto points a (Umeyama 1991).
 
     Minimises sum_i w_i |a_i - (s R b_i + t)|^2. With weighted centroids mu_a, mu_b,
@@ -235,6 +258,13 @@ def umeyama(
     References:
         Umeyama 1991, "Least-squares estimation of transformation parameters between
         two point patterns", IEEE TPAMI 13(4), Eqs. (40)-(42).
+
+    Examples:
+        >>> b = jnp.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        >>> a = 2.0 * so3.apply(so3.rz(0.5), b) + jnp.array([[1.0, 2.0, 3.0]])
+        >>> s, R, t = so3.umeyama(a, b)
+        >>> print(s.round(4), so3.log(R).round(4), t.round(4))
+        2.0 [0.  0.  0.5] [1. 2. 3.]
     """
     a, b, w, dtype = _prepare_pairs("umeyama", a, b, weights)
     total = jnp.sum(w, axis=-1)

@@ -15,6 +15,8 @@ per dtype from ``jnp.finfo``.
 
 from __future__ import annotations
 
+from typing import cast
+
 import jax.numpy as jnp
 from jax import Array
 
@@ -26,7 +28,7 @@ def _polynomial(x: Array, coeffs: tuple[float, ...]) -> Array:
     out = coeffs[-1]
     for c in reversed(coeffs[:-1]):
         out = c + x * out
-    return out
+    return cast(Array, out)  # an array once x has entered (len(coeffs) > 1)
 
 
 def _cutoff(x: Array, coeffs: tuple[float, ...], dropped: float, cancelling: bool) -> float:

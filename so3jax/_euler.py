@@ -19,6 +19,7 @@ angles taken from well-conditioned pairs of quaternion entries.
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import jax.numpy as jnp
 from jax import Array
@@ -26,6 +27,7 @@ from jax.typing import ArrayLike
 
 from ._numerics import check_shape, compute_dtype, default_atol, eps, float_dtype, prepare
 from ._quat import from_matrix_raw as quat_from_matrix_raw
+from ._typing import Bool, Float, Real
 
 _PROPER = ("zxz", "xyx", "yzy", "zyz", "xzx", "yxy")
 _TAIT_BRYAN = ("xyz", "yzx", "zxy", "xzy", "zyx", "yxz")
@@ -44,7 +46,7 @@ def parse_seq(fn: str, seq: str) -> tuple[tuple[int, int, int], bool]:
             f"so3jax.{fn}: seq must be one of {', '.join(VALID_SEQS)} "
             f"(uppercase intrinsic, lowercase extrinsic), got {seq!r}"
         )
-    axes = tuple("xyz".index(ch) for ch in seq.lower())
+    axes = cast("tuple[int, int, int]", tuple("xyz".index(ch) for ch in seq.lower()))
     return axes, seq.islower()
 
 
@@ -164,7 +166,7 @@ def lock_distance_raw(R: Array, axes: tuple[int, int, int], extrinsic: bool) -> 
 # ---------------------------------------------------------------------------
 
 
-def to_matrix(angles: ArrayLike, seq: str) -> Array:
+def to_matrix(angles: Real[ArrayLike, "*batch 3"], seq: str) -> Float[Array, "*batch 3 3"]:
     r"""Rotation matrix of Euler angles.
 
     Intrinsic "ABC": R = R_A(a0) R_B(a1) R_C(a2); extrinsic "abc": R = R_c(a2) R_b(a1)
@@ -181,13 +183,22 @@ def to_matrix(angles: ArrayLike, seq: str) -> Array:
 
     Returns:
         Rotation matrices, shape (..., 3, 3).
+
+    Examples:
+        >>> R = so3.euler.to_matrix(jnp.array([0.0, 0.0, jnp.pi / 2]), "xyz")
+        >>> print(bool(jnp.allclose(R, so3.rz(jnp.pi / 2), atol=1e-6)))
+        True
+        >>> yaw, pitch, roll = 0.3, 0.2, 0.1
+        >>> R = so3.euler.to_matrix(jnp.array([yaw, pitch, roll]), "YXZ")
+        >>> print(bool(jnp.allclose(R, so3.ry(yaw) @ so3.rx(pitch) @ so3.rz(roll), atol=1e-6)))
+        True
     """
     axes, extrinsic = parse_seq("euler.to_matrix", seq)
     (angles,), dtype = prepare("euler.to_matrix", ("angles", angles, (3,)))
     return to_matrix_raw(angles, axes, extrinsic).astype(dtype)
 
 
-def from_matrix(R: ArrayLike, seq: str) -> Array:
+def from_matrix(R: Real[ArrayLike, "*batch 3 3"], seq: str) -> Float[Array, "*batch 3"]:
     r"""Euler angles of a rotation matrix, the inverse of ``to_matrix``.
 
     Via the unit quaternion q = (w, x, y, z) of R: for the extrinsic axis order
@@ -222,13 +233,22 @@ def from_matrix(R: ArrayLike, seq: str) -> Array:
         general and computationally efficient method", PLoS ONE 17(11): e0276302;
         Shuster & Markley 2006, "General formula for extracting the Euler angles",
         J. Guidance, Control, and Dynamics 29(1).
+
+    Examples:
+        >>> R = so3.rz(0.3) @ so3.ry(0.2) @ so3.rx(0.1)
+        >>> print(so3.euler.from_matrix(R, "xyz").round(4))  # extrinsic: x first
+        [0.1 0.2 0.3]
+        >>> print(so3.euler.from_matrix(R, "ZYX").round(4))  # the same R, intrinsic
+        [0.3 0.2 0.1]
     """
     axes, extrinsic = parse_seq("euler.from_matrix", seq)
     (R,), dtype = prepare("euler.from_matrix", ("R", R, (3, 3)))
     return from_matrix_raw(R, axes, extrinsic).astype(dtype)
 
 
-def is_gimbal_locked(R: ArrayLike, seq: str, atol: float | None = None) -> Array:
+def is_gimbal_locked(
+    R: Real[ArrayLike, "*batch 3 3"], seq: str, atol: float | None = None
+) -> Bool[Array, "*batch"]:
     r"""Whether the middle Euler angle of R is within ``atol`` of its singular value.
 
     The singular values are +-pi/2 (Tait-Bryan) and 0, pi (proper Euler). The distance
@@ -245,6 +265,11 @@ def is_gimbal_locked(R: ArrayLike, seq: str, atol: float | None = None) -> Array
 
     Returns:
         Booleans, shape (...).
+
+    Examples:
+        >>> R = so3.euler.to_matrix(jnp.array([0.3, jnp.pi / 2, 0.1]), "xyz")
+        >>> print(so3.euler.is_gimbal_locked(R, "xyz"), so3.euler.is_gimbal_locked(R, "zxz"))
+        True False
     """
     axes, extrinsic = parse_seq("euler.is_gimbal_locked", seq)
     R = jnp.asarray(R)

@@ -19,6 +19,7 @@ from ._coeffs import jacobian_inverse_coeff
 from ._numerics import broadcast_batch, eps, prepare, safe_norm
 from ._skew import cross, hat_raw
 from ._so3 import _project_raw, exp_raw, log_raw, matmul_raw, transpose
+from ._typing import Float, Real
 
 
 def _prepare_samples(fn: str, R: ArrayLike, weights: ArrayLike | None):
@@ -223,7 +224,9 @@ def geodesic_median_raw(R: Array, w: Array, tol: float, max_iter: int) -> Array:
 # ---------------------------------------------------------------------------
 
 
-def chordal_mean(R: ArrayLike, weights: ArrayLike | None = None) -> Array:
+def chordal_mean(
+    R: Real[ArrayLike, "*#batch n 3 3"], weights: Real[ArrayLike, "*#batch n"] | None = None
+) -> Float[Array, "*#batch 3 3"]:
     r"""Chordal L2 mean: argmin over SO(3) of sum_i w_i |R - R_i|_F^2.
 
     Closed form: the nearest rotation to M = sum_i w_i R_i (``project``: SVD with the
@@ -242,18 +245,23 @@ def chordal_mean(R: ArrayLike, weights: ArrayLike | None = None) -> Array:
     References:
         Hartley, Trumpf, Dai, Li 2013, "Rotation averaging", IJCV 103, Sec. 5.3;
         Markley, Cheng, Crassidis, Oshman 2007, "Averaging quaternions", JGCD 30(4).
+
+    Examples:
+        >>> R = jnp.stack([so3.rz(0.1), so3.rz(0.3)])
+        >>> print(so3.log(so3.chordal_mean(R)).round(4))
+        [0.  0.  0.2]
     """
     R, w, dtype = _prepare_samples("chordal_mean", R, weights)
     return chordal_mean_raw(R, w).astype(dtype)
 
 
 def geodesic_mean(
-    R: ArrayLike,
-    weights: ArrayLike | None = None,
+    R: Real[ArrayLike, "*#batch n 3 3"],
+    weights: Real[ArrayLike, "*#batch n"] | None = None,
     *,
     tol: float | None = None,
     max_iter: int = 50,
-) -> Array:
+) -> Float[Array, "*#batch 3 3"]:
     r"""Geodesic (Karcher, Fréchet L2) mean: argmin over SO(3) of sum_i w_i d(R, R_i)^2.
 
     Stationarity: sum_i w_i log(R^T R_i) = 0. Riemannian Gauss-Newton from the chordal
@@ -280,6 +288,11 @@ def geodesic_mean(
         Hartley, Trumpf, Dai, Li 2013, "Rotation averaging", IJCV 103, Sec. 5.1
         (Algorithm 1); Manton 2004, "A globally convergent numerical algorithm for
         computing the centre of mass on compact Lie groups", ICARCV.
+
+    Examples:
+        >>> R = jnp.stack([so3.rz(0.1), so3.rz(0.4)])
+        >>> print(so3.log(so3.geodesic_mean(R, jnp.array([2.0, 1.0]))).round(4))
+        [0.  0.  0.2]
     """
     R, w, dtype = _prepare_samples("geodesic_mean", R, weights)
     tol = _default_tol(R) if tol is None else tol
@@ -287,12 +300,12 @@ def geodesic_mean(
 
 
 def geodesic_median(
-    R: ArrayLike,
-    weights: ArrayLike | None = None,
+    R: Real[ArrayLike, "*#batch n 3 3"],
+    weights: Real[ArrayLike, "*#batch n"] | None = None,
     *,
     tol: float | None = None,
     max_iter: int = 200,
-) -> Array:
+) -> Float[Array, "*#batch 3 3"]:
     r"""Geodesic median (robust L1 mean): argmin over SO(3) of sum_i w_i d(R, R_i).
 
     Weiszfeld on SO(3) from the chordal mean: with r_i = log(R^T R_i),
@@ -327,6 +340,11 @@ def geodesic_median(
         Hartley, Aftab, Trumpf 2011, "L1 rotation averaging using the Weiszfeld
         algorithm", CVPR (Algorithm 1); Vardi, Zhang 2000, "The multivariate
         L1-median and associated data depth", PNAS 97(4).
+
+    Examples:
+        >>> R = jnp.stack([so3.rz(0.1), so3.rz(0.2), so3.rz(2.0)])  # one outlier
+        >>> print(so3.log(so3.geodesic_median(R)).round(4))
+        [0.  0.  0.2]
     """
     R, w, dtype = _prepare_samples("geodesic_median", R, weights)
     tol = _default_tol(R) if tol is None else tol

@@ -12,6 +12,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from ._numerics import eps, prepare
+from ._typing import Float, Real
 
 # a2 counts as parallel to a1 when its component orthogonal to b1 is below this many
 # ulp of |a2|: there its direction is rounding noise.
@@ -63,7 +64,7 @@ def from_6d_raw(x: Array) -> Array:
     return jnp.stack([b1, b2, b3], axis=-1)
 
 
-def from_6d(x: ArrayLike) -> Array:
+def from_6d(x: Real[ArrayLike, "*batch 6"]) -> Float[Array, "*batch 3 3"]:
     r"""Rotation matrix from the 6D representation: Gram-Schmidt on two 3-vectors.
 
     With x = (a1, a2): b1 = a1 / |a1|, b2 = u / |u| with u = a2 - (b1 . a2) b1,
@@ -87,12 +88,19 @@ def from_6d(x: ArrayLike) -> Array:
     References:
         Zhou, Barnes, Lu, Yang, Li, "On the Continuity of Rotation Representations in
         Neural Networks", CVPR 2019 (Section 4.2, the Gram-Schmidt map).
+
+    Examples:
+        >>> R = so3.from_6d(jnp.array([2.0, 0.0, 0.0, 1.0, 1.0, 0.0]))  # any scale
+        >>> print(R.round(4))
+        [[1. 0. 0.]
+         [0. 1. 0.]
+         [0. 0. 1.]]
     """
     (x,), dtype = prepare("from_6d", ("x", x, (6,)))
     return from_6d_raw(x).astype(dtype)
 
 
-def to_6d(R: ArrayLike) -> Array:
+def to_6d(R: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 6"]:
     r"""The 6D representation of a rotation: its first two columns, (R e_1, R e_2).
 
     Args:
@@ -104,6 +112,13 @@ def to_6d(R: ArrayLike) -> Array:
     References:
         Zhou et al., "On the Continuity of Rotation Representations in Neural
         Networks", CVPR 2019.
+
+    Examples:
+        >>> print(so3.to_6d(so3.rz(jnp.pi / 2)).round(4))
+        [ 0.  1.  0. -1.  0.  0.]
+        >>> R = so3.rx(0.4)
+        >>> print(bool(jnp.allclose(so3.from_6d(so3.to_6d(R)), R, atol=1e-6)))
+        True
     """
     (R,), dtype = prepare("to_6d", ("R", R, (3, 3)))
     return jnp.concatenate([R[..., :, 0], R[..., :, 1]], axis=-1).astype(dtype)

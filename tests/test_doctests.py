@@ -109,21 +109,8 @@ def _public_functions() -> dict[str, object]:
     return out
 
 
-# Modules whose examples are still to be written.
-PENDING_MODULES: set[str] = {
-    "so3jax._euler",
-    "so3jax._sixd",
-    "so3jax._mean",
-    "so3jax._align",
-}
-
-
 def test_every_public_function_has_an_example():
-    missing = [
-        name
-        for name, fn in _public_functions().items()
-        if fn.__module__ not in PENDING_MODULES and ">>>" not in (fn.__doc__ or "")
-    ]
+    missing = [name for name, fn in _public_functions().items() if ">>>" not in (fn.__doc__ or "")]
     assert not missing, f"public functions without a docstring example: {missing}"
 
 

@@ -151,6 +151,17 @@ ANNOTATED = {
             "left_jacobian_inverse", "lminus", "log", "lplus", "project", "right_jacobian",
             "right_jacobian_inverse", "rminus", "rplus", "rx", "ry", "rz", "slerp",
             "to_axis_angle", "to_jaxlie", "vee",
+            "from_6d", "to_6d", "align_vectors", "align_vectors_rmsd", "umeyama",
+            "chordal_mean", "geodesic_mean", "geodesic_median",
+        ]
+    ),
+    *(f"so3.euler.{name}" for name in ["to_matrix", "from_matrix", "is_gimbal_locked"]),
+    *(
+        f"so3.quat.{name}"
+        for name in [
+            "apply", "canonicalize", "conjugate", "distance", "exp", "from_matrix",
+            "from_rotvec", "from_xyzw", "inverse", "log", "multiply", "norm", "normalize",
+            "slerp", "to_matrix", "to_rotvec", "to_xyzw",
         ]
     ),
 }  # fmt: skip
