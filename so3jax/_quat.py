@@ -110,12 +110,8 @@ def to_matrix_raw(q: Array) -> Array:
     )
 
 
-def from_matrix_raw(R: Array) -> Array:
-    """Branchless Shepperd/Markley matrix -> unit quaternion with w >= 0.
-
-    All four candidates 4 q_k q (k = w, x, y, z) are formed; the one with the largest
-    pivot 4 q_k^2 is the best conditioned and is normalised (one square root).
-    """
+def _shepperd(R: Array):
+    """The four candidate columns 4 q_k q of K = 4 q q^T, and the choice of the largest pivot."""
     r00, r01, r02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
     r10, r11, r12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
     r20, r21, r22 = R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]
@@ -127,17 +123,41 @@ def from_matrix_raw(R: Array) -> Array:
     s01, s02, s12 = r01 + r10, r02 + r20, r12 + r21
     columns = [(t0, d21, d02, d10), (d21, t1, s01, s02), (d02, s01, t2, s12), (d10, s02, s12, t3)]
     # The largest pivot, by comparisons (elementwise; argmax would split the loop).
-    first, second = t0 >= t1, t2 >= t3
-    pair = jnp.maximum(t0, t1) >= jnp.maximum(t2, t3)
+    choice = (t0 >= t1, t2 >= t3, jnp.maximum(t0, t1) >= jnp.maximum(t2, t3))
+    return columns, choice
 
-    def pick(k0, k1, k2, k3, f=first, s=second, p=pair):
-        return jnp.where(p, jnp.where(f, k0, k1), jnp.where(s, k2, k3))
 
-    cand = pick(*(_pack(*col) for col in columns), *(b[..., None] for b in (first, second, pair)))
-    norm_sq = pick(*(sum(e * e for e in col) for col in columns))
+def _pick(choice, k0, k1, k2, k3):
+    first, second, pair = choice
+    return jnp.where(pair, jnp.where(first, k0, k1), jnp.where(second, k2, k3))
+
+
+def from_matrix_raw(R: Array) -> Array:
+    """Branchless Shepperd/Markley matrix -> unit quaternion with w >= 0.
+
+    All four candidates 4 q_k q (k = w, x, y, z) are formed; the one with the largest
+    pivot 4 q_k^2 is the best conditioned and is normalised (one square root).
+    """
+    columns, choice = _shepperd(R)
+    cand = _pick(tuple(b[..., None] for b in choice), *(_pack(*col) for col in columns))
+    norm_sq = _pick(choice, *(sum(e * e for e in col) for col in columns))
     # w >= 0: the sign of the chosen column's w entry.
-    sign = jnp.where(pick(t0, d21, d02, d10) < 0, -1.0, 1.0)
+    sign = jnp.where(_pick(choice, *(col[0] for col in columns)) < 0, -1.0, 1.0)
     return cand * (sign * jax.lax.rsqrt(norm_sq))[..., None]
+
+
+def from_matrix_fused_raw(R: Array) -> Array:
+    """``from_matrix_raw``, bit for bit, built component by component for larger kernels.
+
+    Inside log, distance or Euler angles XLA fuses these components into the consumer's
+    loop. ``from_matrix_raw``'s stacked candidates are faster alone, but a consumer that
+    slices them makes XLA materialise four (..., 4) arrays (log: 2x slower at 1e6).
+    """
+    columns, choice = _shepperd(R)
+    w, x, y, z = (_pick(choice, *(col[i] for col in columns)) for i in range(4))
+    norm_sq = _pick(choice, *(sum(e * e for e in col) for col in columns))
+    scale = jnp.where(w < 0, -1.0, 1.0) * jax.lax.rsqrt(norm_sq)
+    return _pack(w * scale, x * scale, y * scale, z * scale)
 
 
 def exp_raw(q: Array) -> Array:

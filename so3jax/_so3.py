@@ -31,7 +31,7 @@ from ._numerics import (
     prepare,
     safe_norm,
 )
-from ._quat import from_matrix_raw, random_raw, to_matrix_raw, to_rotvec_raw
+from ._quat import from_matrix_fused_raw, random_raw, to_matrix_raw, to_rotvec_raw
 from ._skew import hat_raw
 from ._typing import Bool, Float, Real
 
@@ -76,8 +76,11 @@ def exp_raw(w: Array) -> Array:
 
 
 def log_raw(R: Array) -> Array:
-    """Via the branchless matrix -> quaternion map, then 2 atan2(|v|, w) v / |v|."""
-    return to_rotvec_raw(from_matrix_raw(R))
+    """Via the branchless matrix -> quaternion map, then 2 atan2(|v|, w) v / |v|.
+
+    The component-wise quaternion lets XLA fuse the whole map into one loop.
+    """
+    return to_rotvec_raw(from_matrix_fused_raw(R))
 
 
 def _jacobian(w: Array, c1: Array, c2: Array) -> Array:
@@ -480,7 +483,7 @@ def distance(
         0.3
     """
     (R1, R2), dtype = prepare("distance", ("R1", R1, (3, 3)), ("R2", R2, (3, 3)))
-    q = from_matrix_raw(matmul_raw(transpose(R1), R2))
+    q = from_matrix_fused_raw(matmul_raw(transpose(R1), R2))
     angle = 2.0 * jnp.arctan2(safe_norm(q[..., 1:]), jnp.abs(q[..., 0]))
     return angle.astype(dtype)
 
@@ -610,7 +613,7 @@ def to_axis_angle(
         [0. 1. 0.] 0.7
     """
     (R,), dtype = prepare("to_axis_angle", ("R", R, (3, 3)))
-    q = from_matrix_raw(R)
+    q = from_matrix_fused_raw(R)
     v = q[..., 1:]
     norm = safe_norm(v, keepdims=True)
     at_identity = norm == 0  # NaN is not 0: NaN in gives NaN out
