@@ -12,7 +12,7 @@ from collections.abc import Callable, Sequence
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
-from jax.typing import ArrayLike
+from jax.typing import ArrayLike, DTypeLike
 
 
 def default_float() -> np.dtype:
@@ -28,7 +28,7 @@ def float_dtype(x: ArrayLike) -> np.dtype:
     return default_float()
 
 
-def compute_dtype(dtype: np.dtype) -> np.dtype:
+def compute_dtype(dtype: DTypeLike) -> np.dtype:
     """Dtype used internally: half precision is computed in float32."""
     return jnp.dtype(jnp.float32) if jnp.dtype(dtype).itemsize < 4 else jnp.dtype(dtype)
 
