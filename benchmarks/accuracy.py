@@ -411,25 +411,29 @@ def summary(results: dict, gap: np.ndarray) -> str:
                 if errs is None:
                     continue
                 rows.append([label, dtype, lib, f"{_max(errs):.2e}", f"{_max(errs, near):.2e}"])
+    dnear = np.asarray(results["derivative_gap"]) <= 1e-5
     for dtype in ("float32", "float64"):
-        r = results["derivative"][dtype]
-        for lib, errs in r.items():
-            rows.append(
-                [
-                    "d/ds log(exp), near pi",
-                    dtype,
-                    lib,
-                    f"{_max(errs):.2e}",
-                    f"{_max(errs, results['derivative_gap'] <= 1e-5):.2e}",
-                ]
-            )
+        for lib, errs in results["derivative"][dtype].items():
+            label = "d/ds log(exp(s n)), s near pi"
+            rows.append([label, dtype, lib, f"{_max(errs):.2e}", f"{_max(errs, dnear):.2e}"])
+    lock = np.asarray(results["euler_delta"]) <= 1e-5
+    for dtype in ("float32", "float64"):
         e = results["euler"][dtype]
         for lib in ("so3jax", "jaxlie", "scipy", "limit"):
             if lib in e:
                 nan = e.get(f"{lib}_nan_fraction", 0.0)
-                cell = f"{np.nanmax(e[lib]):.2e}" + (f" ({nan:.0%} NaN)" if nan else "")
-                rows.append(["Euler xyz round trip, pitch near +-pi/2", dtype, lib, cell, ""])
-    header = ["quantity", "dtype", "library", "max error, all angles", "max, pi - 1e-5 .. pi"]
+                cells = [f"{np.nanmax(e[lib]):.2e}", f"{np.nanmax(np.asarray(e[lib])[lock]):.2e}"]
+                if nan:
+                    cells[0] += f" ({nan:.0%} NaN)"
+                label = "Euler xyz round trip, pitch = +-(pi/2 - delta)"
+                rows.append([label, dtype, lib, *cells])
+    header = [
+        "quantity",
+        "dtype",
+        "library",
+        "max error, all angles",
+        "max, pi - 1e-5 .. pi (Euler: delta <= 1e-5)",
+    ]
     return markdown_table(header, rows)
 
 
