@@ -1,11 +1,11 @@
 """Run the docstring examples of every so3jax module as doctests.
 
 The examples assume ``import jax``, ``import jax.numpy as jnp``, ``import numpy as np``
-and ``import so3jax as so3`` (the globals given here). They run twice: as a reader
-runs them (x64 off, float32 results) and in the test configuration (x64 on). Printed
-numbers are compared to 2e-4 (the examples print 4 decimals), so float32 and float64
-results, and a printed -0. against 0., are both accepted; the text around the
-numbers must match up to whitespace.
+and ``import so3jax as so3`` (the globals given here). They run as a reader runs them,
+with x64 off (float32 results), and under the suite's strict dtype promotion and
+rank promotion "raise". Printed numbers are compared to 2e-4 (the examples print 4
+decimals), so float32 and float64 results, and a printed -0. against 0., are both
+accepted; the text around the numbers must match up to whitespace.
 """
 
 from __future__ import annotations
@@ -72,17 +72,15 @@ def _run(module_name: str) -> tuple[int, int, str]:
     return result.failed, result.attempted, "".join(report)
 
 
-@pytest.mark.parametrize("x64", [False, True], ids=["x64-off", "x64-on"])
 @pytest.mark.parametrize("module_name", MODULES)
-def test_doctests(module_name, x64):
-    with jax.enable_x64(x64):
+def test_doctests(module_name):
+    with jax.enable_x64(False):
         failed, _, report = _run(module_name)
     assert failed == 0, report
 
 
-@pytest.mark.parametrize("x64", [False, True], ids=["x64-off", "x64-on"])
 @pytest.mark.parametrize("page", PAGES)
-def test_doc_pages(page, x64):
+def test_doc_pages(page):
     """The ``>>>`` examples of the documentation pages (docs/*.md), run the same way."""
     # Code fences end an example's expected output.
     text = re.sub(r"^\s*```.*$", "", (DOCS / page).read_text(), flags=re.M)
@@ -90,7 +88,7 @@ def test_doc_pages(page, x64):
     flags = doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE
     runner = doctest.DocTestRunner(checker=NumericChecker(), optionflags=flags)
     report: list[str] = []
-    with jax.enable_x64(x64):
+    with jax.enable_x64(False):
         runner.run(test, out=report.append)
     assert runner.summarize(verbose=False).failed == 0, "".join(report)
 

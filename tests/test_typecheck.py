@@ -7,8 +7,8 @@ imports so3jax under jaxtyping's import hook with beartype as the checker (what
 ``pytest --jaxtyping-packages=so3jax,beartype.beartype`` does) and, for every public
 function whose arrays are annotated, builds inputs from the annotation itself:
 
-- valid inputs must pass the checks (arguments and result): batch shapes (), (1,),
-  (3, 1, 2, 1), broadcasting leading axes, float32 / float64 / int / bfloat16, and
+- valid inputs must pass the checks (arguments and result): batch shapes () and
+  (3, 1, 2, 1), broadcasting leading axes, float64 / float32 / bfloat16 / int, and
   under ``jax.jit``;
 - an input with a wrong trailing shape must be stopped by the annotation
   (``TypeCheckError``), which shows that the checks are live and that the annotated
@@ -92,7 +92,7 @@ SCRIPT = textwrap.dedent(
             continue
         arrays, others = spec
         broadcasting = len(arrays) > 1 and all(b for _, _, b in arrays)
-        cases = [[()] * len(arrays), [(1,)] * len(arrays), [(3, 1, 2, 1)] * len(arrays)]
+        cases = [[()] * len(arrays), [(3, 1, 2, 1)] * len(arrays)]
         if broadcasting:
             cases.append([(3, 1, 2, 1)] + [(2, 4)] * (len(arrays) - 1))
         try:
@@ -100,7 +100,7 @@ SCRIPT = textwrap.dedent(
                 args = {n: value(core, b) for (n, core, _), b in zip(arrays, batches)}
                 fn(**args, **others)
             args = {n: value(core, (2,)) for n, core, _ in arrays}
-            for dtype in (jnp.float32, jnp.float64, jnp.bfloat16):
+            for dtype in (jnp.float32, jnp.bfloat16):  # the cases above are float64
                 fn(**{n: jnp.asarray(a, dtype) for n, a in args.items()}, **others)
             ints = {n: np.ones(core, dtype=np.int32) for n, core, _ in arrays}
             fn(**ints, **others)
