@@ -13,10 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 from jax.typing import ArrayLike, DTypeLike
-from jaxtyping import Float, Real
 
 from ._numerics import check_shape, default_float, prepare
 from ._quat import from_matrix_raw, to_matrix_raw
+from ._typing import Float, Real
 
 if TYPE_CHECKING:
     import jaxlie

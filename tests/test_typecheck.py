@@ -180,3 +180,14 @@ def test_plain_import_keeps_the_contract_error():
     # Without the hook the annotations are inert: the ValueError of the contract.
     with pytest.raises(ValueError, match=r"so3jax\.exp: expected w of shape \(\.\.\., 3\)"):
         so3jax.exp([1.0, 2.0])
+
+
+def test_import_without_jaxtyping():
+    # jaxtyping is a test dependency only: without it so3jax imports and runs.
+    code = (
+        "import sys\n"
+        "sys.modules['jaxtyping'] = None  # any import of it now fails\n"
+        "import so3jax\n"
+        "assert so3jax.exp([0.0, 0.0, 1.0]).shape == (3, 3)\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
