@@ -27,9 +27,9 @@ def to_scipy(R: Real[ArrayLike, "*batch 3 3"]) -> Rotation:
     r"""Rotation matrices as a scipy ``Rotation`` (a host-side object, not traceable).
 
     The quaternion q = (w, x, y, z) of R (branchless Shepperd/Markley map, as in
-    ``quat.from_matrix``) is handed to ``Rotation.from_quat`` in scipy's scalar-last
-    order, so ``to_scipy(R).apply(v)`` equals ``apply(R, v)``. Batch axes are kept
-    (more than one batch axis needs scipy >= 1.16). scipy rejects NaN and zero-norm
+    ``quat.from_matrix``) becomes ``Rotation.from_quat(q, scalar_first=True)``
+    (scipy >= 1.14), so ``to_scipy(R).apply(v)`` equals ``apply(R, v)``. Batch axes
+    are kept (more than one batch axis needs scipy >= 1.16). scipy rejects NaN and zero-norm
     quaternions with its own ``ValueError``: a NaN matrix cannot become a ``Rotation``.
 
     Args:
