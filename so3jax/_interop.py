@@ -29,8 +29,9 @@ def to_scipy(R: Real[ArrayLike, "*batch 3 3"]) -> Rotation:
     The quaternion q = (w, x, y, z) of R (branchless Shepperd/Markley map, as in
     ``quat.from_matrix``) becomes ``Rotation.from_quat(q, scalar_first=True)``
     (scipy >= 1.14), so ``to_scipy(R).apply(v)`` equals ``apply(R, v)``. Batch axes
-    are kept (more than one batch axis needs scipy >= 1.16). scipy rejects NaN and zero-norm
-    quaternions with its own ``ValueError``: a NaN matrix cannot become a ``Rotation``.
+    are kept (more than one needs N-D ``Rotation`` support, as in scipy 1.17). scipy
+    rejects NaN and zero-norm quaternions with its own ``ValueError``: a NaN matrix
+    cannot become a ``Rotation``.
 
     Args:
         R: rotation matrices, shape (..., 3, 3); a concrete array (not a tracer).
