@@ -70,6 +70,7 @@ from typing import Any, NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optimistix as optx
 from jax import Array
@@ -345,7 +346,26 @@ def levenberg_marquardt(
     """optimistix ``LevenbergMarquardt`` that works on float32 problems under x64 and
     starts from a given trust-region step size (1 / damping)."""
     search = _TrustRegion(initial_step_size=initial_step_size)
-    return eqx.tree_at(lambda s: s.search, optx.LevenbergMarquardt(rtol, atol), search)
+    solver = optx.LevenbergMarquardt(rtol, atol, linear_solver=LINEAR_SOLVER)
+    return eqx.tree_at(lambda s: s.search, solver, search)
+
+
+def inner_tol(dtype, tol: float) -> float:
+    """Tolerance of the Levenberg-Marquardt phase and of the final convergence test:
+    1e-5 (float64) or 1e-3 (float32) rad, above the rounding level of cost
+    comparisons (~sqrt(eps)), and never below ``tol``."""
+    return max(tol, 1e-5 if jnp.dtype(dtype) == jnp.float64 else 1e-3)
+
+
+# A stall (every step of an inner solve rejected) counts as reaching the basin only
+# after a re-centring smaller than this (radians): well inside Gauss-Newton's
+# quadratic range.
+STALL = 1e-2
+
+# The damped step is the least-squares solution of [J; sqrt(lambda) I] x = [r; 0]. With
+# 6 unknowns its normal equations are a 6x6 Cholesky solve; lineax's default for
+# Levenberg-Marquardt, QR, factors the whole (3n + 6) x 6 matrix every step.
+LINEAR_SOLVER = lx.Normal(lx.Cholesky())
 
 
 def default_tol(dtype) -> float:
@@ -357,7 +377,8 @@ def _fit_one(residual_fn, R0, t0, data, weights, extra_ok, cfg):
     """Re-centred Levenberg-Marquardt for one problem (vmapped by the callers)."""
     rho, scale, tol, max_steps, max_outer, polish = cfg
     dtype = R0.dtype
-    gn = optx.GaussNewton(tol, tol)
+    itol = inner_tol(dtype, tol)
+    gn = optx.GaussNewton(tol, tol, linear_solver=LINEAR_SOLVER)
     zero = jnp.zeros(3, dtype)
 
     def robust(r):
@@ -372,46 +393,64 @@ def _fit_one(residual_fn, R0, t0, data, weights, extra_ok, cfg):
         sol = optx.least_squares(fn, solver, (zero, zero), (R, t), max_steps=steps, throw=False)
         w, dt = sol.value
         finite = jnp.all(jnp.isfinite(w)) & jnp.all(jnp.isfinite(dt))
-        # A small increment means convergence if the solve terminated by its own
-        # criterion, or moved at all: an increment of exactly zero from a solve that hit
-        # max_steps means every step was rejected (damping still too low), not a minimum.
-        moved = jnp.any(w != 0) | jnp.any(dt != 0)
-        small = (
-            (jnp.linalg.norm(w) <= tol)
-            & (jnp.linalg.norm(dt) <= tol * (1 + jnp.linalg.norm(t)))
-            & ((sol.result == optx.RESULTS.successful) | moved)
-        )
         R_new = jnp.where(finite, so3.lplus(R, w), R)
         t_new = jnp.where(finite, t + dt, t)
-        return R_new, t_new, finite, small, sol.stats["num_steps"].astype(jnp.int32), sol
+        return R_new, t_new, finite, sol
+
+    def cost_of(R, t):
+        r = residual_fn(zero, zero, R, t, data)
+        s = jnp.sum(r * r, axis=-1)
+        return jnp.sum(weights * s * rho_over_s(s, rho, scale))
+
+    def is_small(w, dt, t, eps):
+        return (jnp.linalg.norm(w) <= eps) & (jnp.linalg.norm(dt) <= eps * (1 + jnp.linalg.norm(t)))
 
     def cond(carry):
         k, done = carry[2], carry[4]
         return (k < max_outer) & ~done
 
     def body(carry):
-        R, t, k, steps, done, bad, step_size = carry
-        lm = levenberg_marquardt(tol, tol, step_size)
-        R, t, finite, small, n, sol = recentre(lm, max_steps, R, t)
+        R, t, k, steps, done, bad, step_size, last = carry
+        lm = levenberg_marquardt(itol, itol, step_size)
+        R, t, finite, sol = recentre(lm, max_steps, R, t)
+        w, dt = sol.value
+        # A small increment means the basin is reached if the solve terminated by its
+        # own criterion, or moved at all: an increment of exactly zero from a solve that
+        # hit max_steps means every step was rejected (damping still too low).
+        moved = jnp.any(w != 0) | jnp.any(dt != 0)
+        small = is_small(w, dt, t, itol) & ((sol.result == optx.RESULTS.successful) | moved)
+        # Every step rejected right after a small re-centring: the cost cannot resolve
+        # the remaining error (rounding); hand over to Gauss-Newton, whose own test
+        # below decides convergence.
+        stalled = ~moved & (last <= STALL)
+        n = sol.stats["num_steps"].astype(jnp.int32)
         step_size = jnp.clip(sol.state.search_state.step_size, 1e-12, 1e12).astype(dtype)
-        return R, t, k + 1, steps + n, small | ~finite, ~finite, step_size
+        last = jnp.where(moved, jnp.linalg.norm(w), last)
+        return R, t, k + 1, steps + n, small | stalled | ~finite, ~finite, step_size, last
 
     i0 = jnp.array(0, jnp.int32)
     init = (R0, t0, i0, i0, jnp.array(False), jnp.array(False), jnp.array(1.0, dtype))
-    R, t, k, steps, done, bad, _ = jax.lax.while_loop(cond, body, init)
+    init = init + (jnp.array(jnp.inf, dtype),)
+    R, t, k, steps, done, bad, _, _ = jax.lax.while_loop(cond, body, init)
     converged = done & ~bad
     # Levenberg-Marquardt accepts a step by comparing costs, which float rounding blurs
-    # within ~sqrt(eps) of the minimum. Gauss-Newton steps from w = 0 (exact Jacobian)
-    # need no comparison and take the last digits; applied to converged problems only.
-    # One solve of ``polish`` steps from w = 0 (max_steps counts the first evaluation);
+    # within ~sqrt(eps) of the minimum: it stops at the loose ``itol``. Gauss-Newton
+    # steps from w = 0 (exact Jacobian) need no comparison and take the last digits;
     # so close to the minimum the Jacobian's O(|w|) error after the first is immaterial.
+    # One solve of ``polish`` steps (max_steps counts the first evaluation); its last
+    # proposed step, never taken, is the Gauss-Newton step at the answer: convergence
+    # is declared only if that is below ``itol`` (a gradient test, not a cost one).
     if polish:
-        R_p, t_p, finite, _, _, sol = recentre(gn, polish + 1, R, t)
-        use = converged & finite & (jnp.linalg.norm(sol.value[0]) < 1e-3)
+        R_p, t_p, finite, sol = recentre(gn, polish + 1, R, t)
+        w_next, dt_next = (a - b for a, b in zip(sol.state.y_eval, sol.value, strict=True))
+        near = finite & (jnp.linalg.norm(sol.value[0]) < 1e-3)
+        converged = converged & near & is_small(w_next, dt_next, t_p, itol)
+        # Gauss-Newton need not descend on a non-convex robust cost: keep the better
+        # pose (up to rounding, which the polish is there to get below).
+        slack = 1 + float(jnp.finfo(dtype).eps) ** 0.5
+        use = near & (cost_of(R_p, t_p) <= slack * cost_of(R, t))
         R, t = jnp.where(use, R_p, R), jnp.where(use, t_p, t)
-    r = residual_fn(zero, zero, R, t, data)
-    s = jnp.sum(r * r, axis=-1)
-    cost = jnp.sum(weights * s * rho_over_s(s, rho, scale))
+    cost = cost_of(R, t)
     finite = jnp.isfinite(cost) & ~bad
     geometric = extra_ok(R, t, data)
     success = converged & finite & geometric
@@ -481,10 +520,10 @@ def fit_rigid(
     scale: float = 1.0,
     weights: ArrayLike | None = None,
     tol: float | None = None,
-    max_steps: int = 10,
+    max_steps: int = 3,
     max_outer: int = 30,
     polish: int = 2,
-    chunk: int = 32,
+    chunk: int = 1,
 ) -> tuple[Array, Array, FitInfo]:
     r"""Rigid 3D-3D alignment: argmin over (R, t) of sum_i w_i rho(|R p_i + t - q_i|^2).
 
@@ -572,10 +611,10 @@ def fit_camera_pose(
     scale: float = 1.0,
     weights: ArrayLike | None = None,
     tol: float | None = None,
-    max_steps: int = 10,
+    max_steps: int = 3,
     max_outer: int = 30,
     polish: int = 2,
-    chunk: int = 32,
+    chunk: int = 1,
 ) -> tuple[Array, Array, FitInfo]:
     r"""Camera pose from 2D-3D matches (PnP): argmin sum_i w_i rho(|pi(R X_i + t) - uv_i|^2).
 
