@@ -260,7 +260,7 @@ def identity(shape: Sequence[int] = (), dtype: DTypeLike | None = None) -> Float
     Returns:
         Quaternions, shape (*shape, 4).
 
-    Example:
+    Examples:
         >>> print(so3.quat.identity())
         [1. 0. 0. 0.]
     """
@@ -288,7 +288,7 @@ def multiply(
         Solà 2017, "Quaternion kinematics for the error-state Kalman filter",
         arXiv:1711.02508, Eq. (12).
 
-    Example:
+    Examples:
         >>> i, j = jnp.array([0.0, 1.0, 0.0, 0.0]), jnp.array([0.0, 0.0, 1.0, 0.0])
         >>> print(so3.quat.multiply(i, j), so3.quat.multiply(j, i))  # ij = k, ji = -k
         [0. 0. 0. 1.] [ 0.  0.  0. -1.]
@@ -306,7 +306,7 @@ def conjugate(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
     Returns:
         q*, shape (..., 4).
 
-    Example:
+    Examples:
         >>> print(so3.quat.conjugate(jnp.array([1.0, 2.0, 3.0, 4.0])))
         [ 1. -2. -3. -4.]
     """
@@ -323,7 +323,7 @@ def inverse(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
     Returns:
         q^-1, shape (..., 4).
 
-    Example:
+    Examples:
         >>> q = jnp.array([1.0, 2.0, 3.0, 4.0])
         >>> print(so3.quat.multiply(q, so3.quat.inverse(q)).round(4))
         [1. 0. 0. 0.]
@@ -341,7 +341,7 @@ def norm(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch"]:
     Returns:
         |q|, shape (...).
 
-    Example:
+    Examples:
         >>> print(so3.quat.norm(jnp.array([1.0, 2.0, 2.0, 4.0])))
         5.0
     """
@@ -358,7 +358,7 @@ def normalize(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
     Returns:
         q / |q|, shape (..., 4).
 
-    Example:
+    Examples:
         >>> print(so3.quat.normalize(jnp.array([1.0, 2.0, 2.0, 4.0])))
         [0.2 0.4 0.4 0.8]
     """
@@ -381,7 +381,7 @@ def exp(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
     References:
         Solà 2017, arXiv:1711.02508, Eq. (46)-(47).
 
-    Example:
+    Examples:
         >>> print(so3.quat.exp(jnp.array([0.0, jnp.pi / 2, 0.0, 0.0])).round(4))  # e^(i pi/2) = i
         [0. 1. 0. 0.]
     """
@@ -405,7 +405,7 @@ def log(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
     References:
         Solà 2017, arXiv:1711.02508, Eq. (52)-(53).
 
-    Example:
+    Examples:
         >>> print(so3.quat.log(jnp.array([0.0, 2.0, 0.0, 0.0])).round(4))  # ln 2 + i pi/2
         [0.6931 1.5708 0.     0.    ]
     """
@@ -432,7 +432,7 @@ def apply(
     References:
         Solà 2017, arXiv:1711.02508, Eq. (107).
 
-    Example:
+    Examples:
         >>> q = so3.quat.from_rotvec(jnp.array([0.0, 0.0, jnp.pi / 2]))  # 90 degrees about z
         >>> print(so3.quat.apply(q, jnp.array([1.0, 0.0, 0.0])).round(4))
         [0. 1. 0.]
@@ -458,7 +458,7 @@ def to_matrix(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 3 3"]:
         Solà 2017, "Quaternion kinematics for the error-state Kalman filter",
         arXiv:1711.02508, Eq. (115).
 
-    Example:
+    Examples:
         >>> print(so3.quat.to_matrix(jnp.array([0.0, 0.0, 0.0, 2.0])))  # pi about z, |q| = 2
         [[-1.  0.  0.]
          [ 0. -1.  0.]
@@ -491,7 +491,7 @@ def from_matrix(R: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 4"]:
     References:
         Markley 2008, "Unit quaternion from rotation matrix", J. Guidance 31(2).
 
-    Example:
+    Examples:
         >>> R = jnp.diag(jnp.array([1.0, -1.0, -1.0]))  # 180 degrees about x: exact
         >>> print(so3.quat.from_matrix(R))
         [0. 1. 0. 0.]
@@ -511,7 +511,7 @@ def from_rotvec(w: Real[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 4"]:
     Returns:
         Unit quaternions, shape (..., 4).
 
-    Example:
+    Examples:
         >>> print(so3.quat.from_rotvec(jnp.array([jnp.pi, 0.0, 0.0])).round(4))
         [0. 1. 0. 0.]
     """
@@ -532,7 +532,7 @@ def to_rotvec(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 3"]:
     Returns:
         Rotation vectors, shape (..., 3).
 
-    Example:
+    Examples:
         >>> q = jnp.array([-0.8, 0.0, 0.6, 0.0])  # w < 0: the shorter -q is used
         >>> print(so3.quat.to_rotvec(q).round(4))
         [ 0.     -1.287   0.    ]
@@ -553,7 +553,7 @@ def canonicalize(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
     Returns:
         q or -q, shape (..., 4).
 
-    Example:
+    Examples:
         >>> q = jnp.array([[-1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0]])
         >>> print(so3.quat.canonicalize(q))
         [[1. 0. 0. 0.]
@@ -572,7 +572,7 @@ def from_xyzw(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
     Returns:
         Quaternions (w, x, y, z), shape (..., 4).
 
-    Example:
+    Examples:
         >>> print(so3.quat.from_xyzw(jnp.array([1.0, 2.0, 3.0, 4.0])))
         [4. 1. 2. 3.]
     """
@@ -589,7 +589,7 @@ def to_xyzw(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
     Returns:
         Quaternions (x, y, z, w), shape (..., 4).
 
-    Example:
+    Examples:
         >>> print(so3.quat.to_xyzw(jnp.array([4.0, 1.0, 2.0, 3.0])))
         [1. 2. 3. 4.]
     """
@@ -622,7 +622,7 @@ def slerp(
     References:
         Shoemake 1985, "Animating rotation with quaternion curves", SIGGRAPH.
 
-    Example:
+    Examples:
         >>> q0 = so3.quat.identity()
         >>> q1 = so3.quat.from_rotvec(jnp.array([0.0, 0.0, 1.0]))
         >>> print(so3.quat.to_rotvec(so3.quat.slerp(q0, q1, jnp.array([0.5, 2.0]))).round(4))
@@ -649,7 +649,7 @@ def distance(
     Returns:
         Angles in radians, shape (broadcast(...)).
 
-    Example:
+    Examples:
         >>> q = so3.quat.from_rotvec(jnp.array([0.0, 1e-7, 0.0]))
         >>> print((so3.quat.distance(q, -so3.quat.identity()) / 1e-7).round(4))  # sign-blind
         1.0
@@ -677,7 +677,7 @@ def random(
     References:
         Shoemake 1992, "Uniform random rotations", Graphics Gems III.
 
-    Example:
+    Examples:
         >>> q = so3.quat.random(jax.random.key(0), (1000,))
         >>> print(q.shape, bool(jnp.allclose(so3.quat.norm(q), 1.0, atol=1e-6)))
         (1000, 4) True
