@@ -108,8 +108,13 @@ def _public_functions() -> dict[str, object]:
 
 
 def test_every_public_function_has_an_example():
-    missing = [name for name, fn in _public_functions().items() if ">>>" not in (fn.__doc__ or "")]
-    assert not missing, f"public functions without a docstring example: {missing}"
+    # In an "Examples:" section, which the API reference (griffe) renders as code.
+    missing = [
+        name
+        for name, fn in _public_functions().items()
+        if not re.search(r"^\s*Examples:\n(\s*\n)*\s*>>>", fn.__doc__ or "", re.M)
+    ]
+    assert not missing, f"public functions without an Examples: section: {missing}"
 
 
 def test_the_checker_can_fail():
