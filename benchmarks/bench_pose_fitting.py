@@ -48,15 +48,18 @@ pf = _load_example()
 
 
 def _timed(fn, *args, repeat: int = 3):
-    """(output, first call seconds, best of ``repeat`` later calls)."""
+    """(output, first call seconds, best of ``repeat`` later calls as (wall, CPU) seconds).
+
+    CPU time (this process, all threads) is reported beside wall time: on a shared
+    machine wall time depends on the load, CPU time much less."""
     start = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
     first = time.perf_counter() - start
-    best = np.inf
+    best = (np.inf, np.inf)
     for _ in range(repeat):
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         out = jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - start)
+        best = min(best, (time.perf_counter() - start, time.process_time() - cpu))
     return out, first, best
 
 
@@ -83,36 +86,41 @@ def main(problems: int = 1000, points: int = 100, scipy_problems: int = 1000) ->
     print(f"jax {jax.__version__}, devices {jax.devices()}")
 
     closed = jax.jit(lambda P, Q: so3.umeyama(Q, P, with_scale=False)[1])
-    R_closed, c_first, c_time = _timed(closed, P, Q)
+    R_closed, c_first, (c_time, c_cpu) = _timed(closed, P, Q)
 
     fit = jax.jit(pf.fit_rigid)
-    (R, t, info), f_first, f_time = _timed(fit, P, Q, R0, t0)
+    (R, t, info), f_first, (f_time, f_cpu) = _timed(fit, P, Q, R0, t0)
     fit_err = _angle_deg(R, R_closed).max()
 
     m = min(scipy_problems, problems)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     R_scipy = np.stack([_scipy_fit(P[b], Q[b], R0[b], t0[b]) for b in range(m)])
-    s_time = time.perf_counter() - start
+    s_time, s_cpu = time.perf_counter() - start, time.process_time() - cpu
     scipy_err = _angle_deg(R_scipy, np.asarray(R_closed)[:m]).max()
 
     rows = [
-        ("so3jax fit_rigid (jit, batched)", f_time / problems, fit_err, problems),
-        ("scipy least_squares (loop)", s_time / m, scipy_err, m),
-        ("closed form umeyama (jit, batched)", c_time / problems, 0.0, problems),
+        ("so3jax fit_rigid (jit, batched)", f_time / problems, f_cpu / problems, fit_err, problems),
+        ("scipy least_squares (loop)", s_time / m, s_cpu / m, scipy_err, m),
+        ("closed form umeyama (jit, batched)", c_time / problems, c_cpu / problems, 0.0, problems),
     ]
-    print(f"\n{'method':36s} {'per problem':>12s}  max angle to closed form")
-    for name, sec, err, count in rows:
-        print(f"{name:36s} {sec * 1e6:9.1f} us  {err:9.1e} deg  ({count} problems)")
+    print(f"\n{'method':36s} {'wall/problem':>12s} {'CPU/problem':>12s}  max angle to closed form")
+    for name, sec, cpu_sec, err, count in rows:
+        print(
+            f"{name:36s} {sec * 1e6:9.1f} us {cpu_sec * 1e6:9.1f} us  {err:9.1e} deg"
+            f"  ({count} problems)"
+        )
     print(
         f"\nfit_rigid: batch {f_time:.3f} s steady state, compile (first call minus "
         f"steady) {f_first - f_time:.2f} s; {np.mean(info.success):.1%} converged, "
-        f"LM steps median {np.median(info.steps):.0f} max {np.max(info.steps)}"
+        f"LM steps median {np.median(info.steps):.0f} max {np.max(info.steps)}, "
+        f"re-centrings median {np.median(info.recentres):.0f} max {np.max(info.recentres)}"
     )
     print(f"umeyama: batch {c_time * 1e3:.2f} ms, compile {c_first - c_time:.2f} s")
     ratio = rows[1][1] / rows[0][1]
+    ratio_cpu = rows[1][2] / rows[0][2]
     print(
-        f"per problem: fit_rigid {ratio:.1f}x faster than scipy; "
-        f"the closed form {rows[0][1] / rows[2][1]:.0f}x faster than fit_rigid"
+        f"per problem: fit_rigid {ratio:.1f}x (wall) / {ratio_cpu:.1f}x (CPU) faster than "
+        f"scipy; the closed form {rows[0][2] / rows[2][2]:.0f}x (CPU) faster than fit_rigid"
     )
 
     # What the re-centring buys: one long LM solve in w around the start, from 179 degrees.
@@ -125,7 +133,7 @@ def main(problems: int = 1000, points: int = 100, scipy_problems: int = 1000) ->
         ("no re-centring, 1 solve <= 300 steps", {"max_outer": 1, "max_steps": 300}),
     ]:
         f = jax.jit(functools.partial(pf.fit_rigid, **kwargs))
-        (Rk, _, ik), _, tk = _timed(f, P[:k], Q[:k], R179[:k], t179[:k], repeat=1)
+        (Rk, _, ik), _, (tk, _) = _timed(f, P[:k], Q[:k], R179[:k], t179[:k], repeat=1)
         e = _angle_deg(Rk, np.asarray(R_closed)[:k])
         ablation.append(
             (label, np.mean(e < 1e-6), np.median(ik.steps), np.max(ik.steps), e.max(), tk)
@@ -134,7 +142,12 @@ def main(problems: int = 1000, points: int = 100, scipy_problems: int = 1000) ->
     print("LM steps median and max, worst error, batch time:")
     for label, frac, med, mx, worst, tk in ablation:
         print(f"  {label:38s} {frac:6.1%}  {med:5.0f} {mx:5d}  {worst:9.1e} deg  {tk:.3f} s")
-    return {"ratio_scipy": ratio, "fit_err_deg": fit_err, "scipy_err_deg": scipy_err}
+    return {
+        "ratio_scipy": ratio,
+        "ratio_scipy_cpu": ratio_cpu,
+        "fit_err_deg": fit_err,
+        "scipy_err_deg": scipy_err,
+    }
 
 
 if __name__ == "__main__":

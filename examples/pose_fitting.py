@@ -352,9 +352,9 @@ def levenberg_marquardt(
 
 def inner_tol(dtype, tol: float) -> float:
     """Tolerance of the Levenberg-Marquardt phase and of the final convergence test:
-    1e-5 (float64) or 1e-3 (float32) rad, above the rounding level of cost
+    1e-4 (float64) or 1e-3 (float32) rad, above the rounding level of cost
     comparisons (~sqrt(eps)), and never below ``tol``."""
-    return max(tol, 1e-5 if jnp.dtype(dtype) == jnp.float64 else 1e-3)
+    return max(tol, 1e-4 if jnp.dtype(dtype) == jnp.float64 else 1e-3)
 
 
 # A stall (every step of an inner solve rejected) counts as reaching the basin only
@@ -486,7 +486,9 @@ def _batched(fn, batch: tuple[int, ...], args: tuple, core_ndims: tuple[int, ...
         for a, k in zip(args, core_ndims, strict=True)
     ]
     size = flat[0].shape[0]
-    if size <= chunk:
+    if chunk == 1:
+        out = jax.lax.map(lambda xs: fn(*xs), tuple(flat))
+    elif size <= chunk:
         out = jax.vmap(fn)(*flat)
     else:
         out = jax.lax.map(lambda xs: fn(*xs), tuple(flat), batch_size=chunk)
@@ -523,7 +525,7 @@ def fit_rigid(
     max_steps: int = 3,
     max_outer: int = 30,
     polish: int = 2,
-    chunk: int = 1,
+    chunk: int = 8,
 ) -> tuple[Array, Array, FitInfo]:
     r"""Rigid 3D-3D alignment: argmin over (R, t) of sum_i w_i rho(|R p_i + t - q_i|^2).
 
@@ -614,7 +616,7 @@ def fit_camera_pose(
     max_steps: int = 3,
     max_outer: int = 30,
     polish: int = 2,
-    chunk: int = 1,
+    chunk: int = 8,
 ) -> tuple[Array, Array, FitInfo]:
     r"""Camera pose from 2D-3D matches (PnP): argmin sum_i w_i rho(|pi(R X_i + t) - uv_i|^2).
 

@@ -243,14 +243,16 @@ def test_fit_vmap_agrees_with_batched_jit(dtype):
     np.testing.assert_array_equal(np.asarray(batched[2].success), np.asarray(vmapped[2].success))
 
 
-def test_fit_chunked_equals_one_vmap():
-    """Batches larger than ``chunk`` go through lax.map over chunks: same answers."""
+@pytest.mark.parametrize("chunk", [1, 32], ids=["lax.map", "one vmap"])
+def test_fit_chunked_equals_one_vmap(chunk):
+    """Batches larger than ``chunk`` go through lax.map over chunks (default 8), chunk=1
+    through a plain lax.map, chunk >= batch through one vmap: same answers, same steps."""
     d = _rigid_data(0.0)
     R0 = pf.rotate_about_axis(np.random.default_rng(17), d["R"], 90.0)
-    one = _rigid(d["P"], d["Q"], R0, _ones(d))
-    chunked = jax.jit(functools.partial(pf.fit_rigid, chunk=8))(d["P"], d["Q"], R0)
-    np.testing.assert_allclose(np.asarray(chunked[0]), np.asarray(one[0]), atol=1e-14, rtol=0)
-    np.testing.assert_array_equal(np.asarray(chunked[2].steps), np.asarray(one[2].steps))
+    chunked = _rigid(d["P"], d["Q"], R0, _ones(d))
+    other = jax.jit(functools.partial(pf.fit_rigid, chunk=chunk))(d["P"], d["Q"], R0)
+    np.testing.assert_allclose(np.asarray(other[0]), np.asarray(chunked[0]), atol=1e-14, rtol=0)
+    np.testing.assert_array_equal(np.asarray(other[2].steps), np.asarray(chunked[2].steps))
 
 
 def test_shape_errors():
