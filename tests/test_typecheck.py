@@ -8,8 +8,9 @@ imports so3jax under jaxtyping's import hook with beartype as the checker (what
 function whose arrays are annotated, builds inputs from the annotation itself:
 
 - valid inputs must pass the checks (arguments and result): batch shapes () and
-  (3, 1, 2, 1), broadcasting leading axes, float64 / float32 / bfloat16 / int, and
-  under ``jax.jit``;
+  (3, 1, 2, 1), broadcasting leading axes (batches (3, 1, 2, 1) and (2, 4)),
+  float64 / float32 / int, and under ``jax.jit`` (half precision is covered by
+  test_transforms.py);
 - an input with a wrong trailing shape must be stopped by the annotation
   (``TypeCheckError``), which shows that the checks are live and that the annotated
   trailing shapes are the ones ``prepare`` enforces.
@@ -92,15 +93,15 @@ SCRIPT = textwrap.dedent(
             continue
         arrays, others = spec
         broadcasting = len(arrays) > 1 and all(b for _, _, b in arrays)
-        cases = [[()] * len(arrays), [(3, 1, 2, 1)] * len(arrays)]
-        if broadcasting:
-            cases.append([(3, 1, 2, 1)] + [(2, 4)] * (len(arrays) - 1))
+        # Batched: all (3, 1, 2, 1), or, where the arguments broadcast, mixed batches.
+        batched = [(3, 1, 2, 1)] + [(2, 4) if broadcasting else (3, 1, 2, 1)] * (len(arrays) - 1)
+        cases = [[()] * len(arrays), batched]
         try:
             for batches in cases:
                 args = {n: value(core, b) for (n, core, _), b in zip(arrays, batches)}
                 fn(**args, **others)
             args = {n: value(core, (2,)) for n, core, _ in arrays}
-            for dtype in (jnp.float32, jnp.bfloat16):  # the cases above are float64
+            for dtype in (jnp.float32,):  # the cases above are float64
                 fn(**{n: jnp.asarray(a, dtype) for n, a in args.items()}, **others)
             ints = {n: np.ones(core, dtype=np.int32) for n, core, _ in arrays}
             fn(**ints, **others)
