@@ -1,7 +1,5 @@
 site_name: so3jax
 site_description: Pure-function JAX library for 3D rotations
-repo_url: https://github.com/so3jax/so3jax
-edit_uri: ""
 strict: true
 
 theme:
