@@ -15,10 +15,16 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from ._align import check_samples, prepare_weights
-from ._coeffs import jacobian_inverse_coeff
 from ._numerics import broadcast_batch, eps, prepare, safe_norm
-from ._skew import cross, hat_raw
-from ._so3 import _project_raw, exp_raw, log_raw, matmul_raw, transpose
+from ._skew import cross
+from ._so3 import (
+    _project_raw,
+    exp_raw,
+    log_raw,
+    matmul_raw,
+    right_jacobian_inverse_raw,
+    transpose,
+)
 from ._typing import Float, Real
 
 
@@ -44,11 +50,8 @@ def _residuals(X: Array, R: Array) -> Array:
 
 
 def _left_jacobian_inverse(r: Array) -> Array:
-    """J_l^-1(r) = I - [r]x / 2 + c(t^2) (r r^T - t^2 I), c = (1 - (t/2) cot(t/2)) / t^2."""
-    theta_sq = jnp.sum(r * r, axis=-1)[..., None, None]
-    eye = jnp.broadcast_to(jnp.eye(3, dtype=r.dtype), r.shape[:-1] + (3, 3))
-    outer = r[..., :, None] * r[..., None, :]
-    return eye - 0.5 * hat_raw(r) + jacobian_inverse_coeff(theta_sq) * (outer - theta_sq * eye)
+    """J_l^-1(r) = J_r^-1(-r), the shared kernel of so3jax.left_jacobian_inverse."""
+    return right_jacobian_inverse_raw(-r)
 
 
 def _default_tol(x: Array) -> float:
