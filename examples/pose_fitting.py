@@ -29,15 +29,30 @@ re-centring step falls below a tolerance. (The fixed points are right either way
 the wrong Jacobian differs from the true one by the invertible factor J_l(w), so
 J^T r = 0 at the same points; only the path to them suffers.) Measured by
 benchmarks/bench_pose_fitting.py on 3D-3D problems from 179 degrees: re-centred, all
-200 agree with the closed form to 2e-12 degrees after 36 steps (median); one solve
-without re-centring, none does after 300 steps (worst 79 degrees off).
+200 agree with the closed form to 4e-12 degrees after 20 steps (median, max 21); one
+solve without re-centring, none does after 300 steps (worst 79 degrees off).
 
-Two more details make it robust and exact. The trust-region step size (1 / damping)
-is carried from one inner solve to the next, so that re-centring does not reset the
-damping. And Levenberg-Marquardt accepts steps by comparing costs, which rounding blurs
-within ~sqrt(eps) of the minimum, so converged problems get two final Gauss-Newton
-steps from w = 0 (``polish``): 3D-3D fits then agree with Kabsch to ~1e-12 degrees
-in float64 instead of ~1e-8.
+Since the Jacobian is exact only at w = 0, the inner solves are short (3 steps: the
+evaluation at w = 0 and two steps) and re-centre often. The trust-region step size
+(1 / damping) is carried from one inner solve to the next, so that re-centring does not
+reset the damping. Levenberg-Marquardt accepts steps by comparing costs, which rounding
+blurs within ~sqrt(eps) of the minimum (every step is then rejected, the solve stalls),
+so it only runs to a loose tolerance (1e-4 rad in float64, 1e-3 in float32, or a stall
+right after a re-centring below 1e-2 rad); then two Gauss-Newton steps from w = 0
+(``polish``) take the last digits, and convergence is declared only if the next
+Gauss-Newton step, proposed and not taken, is below that tolerance (a gradient test,
+not a cost comparison): 3D-3D fits agree with Kabsch to ~1e-11 degrees in float64.
+Each damped step solves the 6x6 normal equations by Cholesky
+(``lineax.Normal(lineax.Cholesky())``) instead of a QR of the (3n + 6) x 6 system.
+
+Speed, measured by benchmarks/bench_pose_fitting.py on this project's 2-core CPU
+machine (shared, so ratios are taken within one run): 1000 problems of 100 points from
+90 degrees, float64, take 8 Levenberg-Marquardt steps (max 9) in 3 re-centrings plus
+the polish, about 0.2-0.35 ms of CPU per problem, 7-15x less than
+``scipy.optimize.least_squares`` on the same residual (2-4 ms), which stops ~1e-7
+degrees from the closed form. Each step costs ~20-30 us per problem (the
+linearisation, the Jacobian materialised from 6 JVPs, the trust-region bookkeeping);
+the closed form (``so3jax.umeyama``) is ~30x faster still.
 
 Robust losses rho(s) of the squared residual norm s (Huber, Cauchy, with a scale c)
 enter as a reweighted residual r sqrt(rho(s) / s), whose sum of squares is the robust
@@ -474,10 +489,10 @@ def _batched(fn, batch: tuple[int, ...], args: tuple, core_ndims: tuple[int, ...
     """Apply a one-problem function over the flattened leading batch axes.
 
     Problems are vmapped in chunks of ``chunk`` (``lax.map(..., batch_size=chunk)``): the
-    working set of a chunk stays in cache (measured here: 1000 problems of 100 points in
-    one vmap ran 3-4x slower per problem than chunks of 100, and chunks of 32 were
-    faster again), and a slow problem holds back only its own chunk, since a vmapped
-    while loop runs until its slowest member stops.
+    working set of a chunk stays in cache, and a slow problem holds back only its own
+    chunk, since a vmapped while loop runs until its slowest member stops (measured
+    here on 256 problems of 100 points: chunks of 8 took 200-260 us of CPU per
+    problem, chunks of 32 and a plain ``lax.map``, chunk = 1, 290-310 us).
     """
     if batch == ():
         return fn(*args)
@@ -523,7 +538,7 @@ def fit_rigid(
     weights: ArrayLike | None = None,
     tol: float | None = None,
     max_steps: int = 3,
-    max_outer: int = 30,
+    max_outer: int = 100,
     polish: int = 2,
     chunk: int = 8,
 ) -> tuple[Array, Array, FitInfo]:
@@ -546,11 +561,13 @@ def fit_rigid(
         scale: the loss's scale c, in the points' units.
         weights: per-point weights >= 0, shape (..., n); 0 masks a point (padding).
         tol: re-centring and inner tolerance; default 1e-10 (float64), 1e-6 (float32).
-        max_steps: Levenberg-Marquardt steps per inner solve (few: a short solve keeps
-            the increment, and the Jacobian's error, small).
+        max_steps: Levenberg-Marquardt evaluations per inner solve, the first at w = 0
+            (few: a short solve keeps the increment, and the Jacobian's error, small).
         max_outer: maximum number of inner solves (re-centrings).
-        polish: Gauss-Newton steps after convergence, for the last digits (0: none).
-        chunk: problems vmapped together; larger batches are mapped chunk by chunk.
+        polish: Gauss-Newton steps after convergence, for the last digits and the
+            convergence test (0: none; convergence then rests on the cost-based test).
+        chunk: problems vmapped together; larger batches are mapped chunk by chunk
+            (1: a plain ``lax.map``, no vmap).
 
     Returns:
         (R, t, info): rotations (..., 3, 3), translations (..., 3) in the dtype of P
@@ -614,7 +631,7 @@ def fit_camera_pose(
     weights: ArrayLike | None = None,
     tol: float | None = None,
     max_steps: int = 3,
-    max_outer: int = 30,
+    max_outer: int = 100,
     polish: int = 2,
     chunk: int = 8,
 ) -> tuple[Array, Array, FitInfo]:
@@ -1018,7 +1035,7 @@ def main(batch: int = 128, n: int = 100, seed: int = 0) -> dict[str, Any]:
         xytext=(-95, 25),
         textcoords="offset points",
     )
-    ax.set_xlabel("re-centrings (inner Levenberg-Marquardt solves of <= 10 steps)")
+    ax.set_xlabel("re-centrings (inner Levenberg-Marquardt solves of <= 3 steps)")
     ax.set_ylabel("angle to the closed form (deg)")
     ax.set_title(f"3D-3D from 179 deg, {batch} problems")
     ax.legend()
