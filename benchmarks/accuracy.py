@@ -19,7 +19,7 @@ References are mpmath at 40 digits, computed from the dtype-rounded inputs. The
 same measure: the mpmath answer for the rounded input (for log and distance: of the
 nearest rotation, found by polar iteration), rounded to the dtype.
 
-    python benchmarks/accuracy.py            # 41 + 41 angles, 4 axes: about a minute
+    python benchmarks/accuracy.py            # 41 + 41 angles, 4 axes: a few minutes
     python benchmarks/accuracy.py --quick    # a few angles: seconds (CI)
 
 Writes a markdown table to stdout, the numbers to ``--json`` and the plots to
