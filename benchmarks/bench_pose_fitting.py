@@ -14,13 +14,14 @@ Accuracy is the angle to the closed form (max over the batch). Wall and CPU time
 both reported; the machine may be shared, so compare ratios from one run.
 
 Measured on the project's 2-core x86-64 CPU machine (shared with other work), jax
-0.10.2, optimistix 0.1.0, three runs: fit_rigid 0.2-0.33 ms of CPU per problem (8
+0.10.2, optimistix 0.1.0, four runs: fit_rigid 0.2-0.33 ms of CPU per problem (8
 Levenberg-Marquardt steps median, max 9, 3 re-centrings, 100% converged, max 7e-12
-degrees from the closed form); scipy 2.3-4 ms per problem (1.4e-7 degrees); ratio 7-15x
-in CPU time, short of a 20x target: the steps are few, each costs ~20-30 us per problem
-in optimistix's machinery (linearise, materialise, trust region). The closed form is
-~30x faster than fit_rigid. From 179 degrees: re-centred 100% within 1e-6 degrees
-(20 steps median); without re-centring 0% after 300 steps.
+degrees from the closed form); scipy 2.3-4 ms per problem (1.4e-7 degrees); ratio
+7-17x (the last run: 11x in CPU time, 17x in wall time), short of a 20x target: the
+steps are few, but each costs ~20-30 us per problem in optimistix's machinery
+(linearise, materialise the Jacobian, trust region). The closed form is 20-30x faster
+than fit_rigid. From 179 degrees: re-centred 100% within 1e-6 degrees (20 steps
+median); without re-centring 0% after 300 steps.
 
 Run:
 ``python benchmarks/bench_pose_fitting.py [--problems 1000] [--points 100] [--scipy 1000]``.

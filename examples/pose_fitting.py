@@ -48,11 +48,11 @@ Each damped step solves the 6x6 normal equations by Cholesky
 Speed, measured by benchmarks/bench_pose_fitting.py on this project's 2-core CPU
 machine (shared, so ratios are taken within one run): 1000 problems of 100 points from
 90 degrees, float64, take 8 Levenberg-Marquardt steps (max 9) in 3 re-centrings plus
-the polish, about 0.2-0.35 ms of CPU per problem, 7-15x less than
+the polish, about 0.2-0.33 ms of CPU per problem, 7-17x less than
 ``scipy.optimize.least_squares`` on the same residual (2-4 ms), which stops ~1e-7
 degrees from the closed form. Each step costs ~20-30 us per problem (the
 linearisation, the Jacobian materialised from 6 JVPs, the trust-region bookkeeping);
-the closed form (``so3jax.umeyama``) is ~30x faster still.
+the closed form (``so3jax.umeyama``) is 20-30x faster still.
 
 Robust losses rho(s) of the squared residual norm s (Huber, Cauchy, with a scale c)
 enter as a reweighted residual r sqrt(rho(s) / s), whose sum of squares is the robust
