@@ -26,7 +26,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from ._numerics import check_shape, compute_dtype, default_atol, eps, float_dtype, prepare
-from ._quat import from_matrix_raw as quat_from_matrix_raw
+from ._quat import from_matrix_fused_raw as quat_from_matrix_raw
 from ._typing import Bool, Float, Real
 
 _PROPER = ("zxz", "xyx", "yzy", "zyz", "xzx", "yxy")
