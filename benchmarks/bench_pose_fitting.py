@@ -168,5 +168,14 @@ if __name__ == "__main__":
     parser.add_argument("--problems", type=int, default=1000)
     parser.add_argument("--points", type=int, default=100)
     parser.add_argument("--scipy", type=int, default=1000, help="problems solved by scipy")
+    parser.add_argument("--quick", action="store_true", help="16 small problems: checks it runs")
+    parser.add_argument("--json", type=str, default=None, help="write the figures to this file")
     a = parser.parse_args()
-    main(a.problems, a.points, a.scipy)
+    if a.quick:
+        a.problems, a.points, a.scipy = 16, 20, 16
+    figures = main(a.problems, a.points, a.scipy)
+    if a.json:
+        import json
+
+        with open(a.json, "w") as f:
+            json.dump({k: float(v) for k, v in figures.items()}, f, indent=2)
