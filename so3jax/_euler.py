@@ -27,6 +27,7 @@ from jax.typing import ArrayLike
 
 from ._numerics import check_shape, compute_dtype, default_atol, eps, float_dtype, prepare
 from ._quat import from_matrix_fused_raw as quat_from_matrix_raw
+from ._so3 import elementary_raw
 from ._typing import Bool, Float, Real
 
 _PROPER = ("zxz", "xyx", "yzy", "zyz", "xzx", "yxy")
@@ -50,20 +51,8 @@ def parse_seq(fn: str, seq: str) -> tuple[tuple[int, int, int], bool]:
     return axes, seq.islower()
 
 
-def _elementary(axis: int, angle: Array) -> Array:
-    """Counter-clockwise rotation by ``angle`` about coordinate axis ``axis``, (..., 3, 3)."""
-    c, s = jnp.cos(angle), jnp.sin(angle)
-    one, zero = jnp.ones_like(angle), jnp.zeros_like(angle)
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    rows = [[zero, zero, zero] for _ in range(3)]
-    rows[axis][axis] = one
-    rows[i][i], rows[i][j] = c, -s
-    rows[j][i], rows[j][j] = s, c
-    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
-
-
 def to_matrix_raw(angles: Array, axes: tuple[int, int, int], extrinsic: bool) -> Array:
-    mats = [_elementary(ax, angles[..., n]) for n, ax in enumerate(axes)]
+    mats = [elementary_raw(ax, angles[..., n]) for n, ax in enumerate(axes)]
     if extrinsic:
         mats = mats[::-1]
     out = jnp.einsum("...ij,...jk->...ik", mats[0], mats[1])

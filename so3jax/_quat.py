@@ -28,7 +28,7 @@ from jax import Array
 from jax.typing import ArrayLike, DTypeLike
 
 from ._coeffs import atan_ratio, cos_from_sq, cos_half, sinc, sinc_half
-from ._numerics import broadcast_batch, compute_dtype, default_float, prepare
+from ._numerics import broadcast_batch, compute_dtype, default_float, prepare, safe_norm
 from ._typing import Float, Real
 
 # ---------------------------------------------------------------------------
@@ -43,13 +43,6 @@ def _parts(x: Array) -> list[Array]:
 
 def _pack(*parts: Array) -> Array:
     return jnp.stack(parts, axis=-1)
-
-
-def _norm(v: Array, axis: int = -1) -> Array:
-    """Euclidean norm with gradient 0 at 0 that keeps NaN (a NaN input gives NaN)."""
-    sq = jnp.sum(v * v, axis=axis)
-    positive = sq > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), sq)
 
 
 # The kernels below work on components (arrays of the batch shape) and stack once at
@@ -346,7 +339,7 @@ def norm(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch"]:
         5.0
     """
     (q,), dtype = prepare("quat.norm", ("q", q, (4,)))
-    return _norm(q).astype(dtype)
+    return safe_norm(q).astype(dtype)
 
 
 def normalize(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:

@@ -517,16 +517,21 @@ def slerp(
     return matmul_raw(R1, exp_raw(t[..., None] * w)).astype(dtype)
 
 
-def _axis_rotation(fn: str, a: ArrayLike, axis: int) -> Array:
-    (a,), dtype = prepare(fn, ("angle", a, ()))
-    c, s = jnp.cos(a), jnp.sin(a)
-    one, zero = jnp.ones_like(a), jnp.zeros_like(a)
+def elementary_raw(axis: int, angle: Array) -> Array:
+    """Counter-clockwise rotation by ``angle`` about coordinate axis ``axis``, (..., 3, 3)."""
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    one, zero = jnp.ones_like(angle), jnp.zeros_like(angle)
     i, j = [(1, 2), (2, 0), (0, 1)][axis]
     rows = [[zero, zero, zero] for _ in range(3)]
     rows[axis][axis] = one
     rows[i][i], rows[i][j] = c, -s
     rows[j][i], rows[j][j] = s, c
-    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2).astype(dtype)
+    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def _axis_rotation(fn: str, a: ArrayLike, axis: int) -> Array:
+    (a,), dtype = prepare(fn, ("angle", a, ()))
+    return elementary_raw(axis, a).astype(dtype)
 
 
 def rx(angle: Real[ArrayLike, "*batch"]) -> Float[Array, "*batch 3 3"]:
