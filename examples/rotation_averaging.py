@@ -176,6 +176,15 @@ def geodesic_residual(w_i: Array, w_j: Array, A: Array, R_k: Array) -> Array:
     return geodesic_residual_plain(w_i, w_j, A, R_k)
 
 
+def _measurement_tangent(plain, w_i, w_j, A, R_k, dA, dR):
+    """Tangent of a residual in the measurements (unused by the solver): plain autodiff."""
+    if _is_zero(dA) and _is_zero(dR):
+        return 0.0
+    dA = jnp.zeros_like(A) if _is_zero(dA) else dA
+    dR = jnp.zeros_like(R_k) if _is_zero(dR) else dR
+    return jax.jvp(lambda A_, R_: plain(w_i, w_j, A_, R_), (A, R_k), (dA, dR))[1]
+
+
 def _geodesic_jvp(primals, tangents):
     w_i, w_j, A, R_k = primals
     dw_i, dw_j, dA, dR = tangents
@@ -187,16 +196,7 @@ def _geodesic_jvp(primals, tangents):
     if not _is_zero(dw_i):
         inner = inner - _bmv(_t(B), _bmv(so3.left_jacobian(w_i), dw_i))
     dr = _bmv(so3.right_jacobian_inverse(r), inner)
-    if not (_is_zero(dA) and _is_zero(dR)):
-        # Derivatives in the measurements are not used by the solver; plain autodiff.
-        dA = jnp.zeros_like(A) if _is_zero(dA) else dA
-        dR = jnp.zeros_like(R_k) if _is_zero(dR) else dR
-        dr = (
-            dr
-            + jax.jvp(lambda A_, R_: geodesic_residual_plain(w_i, w_j, A_, R_), (A, R_k), (dA, dR))[
-                1
-            ]
-        )
+    dr = dr + _measurement_tangent(geodesic_residual_plain, w_i, w_j, A, R_k, dA, dR)
     return r, dr
 
 
@@ -249,15 +249,7 @@ def _chordal_jvp(primals, tangents):
     if not _is_zero(dw_i):
         u = u - _bmv(_t(B), _bmv(so3.left_jacobian(w_i), dw_i))
     dr = (_SQRT8 / 2) * (q[..., :1] * u + jnp.cross(q[..., 1:], u))
-    if not (_is_zero(dA) and _is_zero(dR)):
-        dA = jnp.zeros_like(A) if _is_zero(dA) else dA
-        dR = jnp.zeros_like(R_k) if _is_zero(dR) else dR
-        dr = (
-            dr
-            + jax.jvp(lambda A_, R_: chordal_residual_plain(w_i, w_j, A_, R_), (A, R_k), (dA, dR))[
-                1
-            ]
-        )
+    dr = dr + _measurement_tangent(chordal_residual_plain, w_i, w_j, A, R_k, dA, dR)
     return r, dr
 
 
