@@ -14,7 +14,7 @@ nav:
   - Getting started: getting-started.md
   - Conventions: conventions.md
   - Numerics: numerics.md
-  - Examples: examples.md
+  - Solvers and examples: examples.md
   - Shapes and types: typing.md
   - Migrating:
       - From scipy Rotation: migration-scipy.md
@@ -26,6 +26,8 @@ nav:
       - Other representations: api/representations.md
       - Averaging and alignment: api/averaging.md
       - Interop: api/interop.md
+      - Pose fitting (so3jax.fitting): api/fitting.md
+      - Rotation averaging (so3jax.averaging): api/rotation-averaging.md
 
 markdown_extensions:
   - admonition

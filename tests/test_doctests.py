@@ -27,7 +27,9 @@ import so3jax
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 PAGES = sorted(p.name for p in DOCS.glob("*.md")) if DOCS.is_dir() else []
 
-MODULES = sorted(["so3jax"] + [f"so3jax.{m.name}" for m in pkgutil.iter_modules(so3jax.__path__)])
+MODULES = sorted(
+    ["so3jax"] + [m.name for m in pkgutil.walk_packages(so3jax.__path__, "so3jax.") if not m.ispkg]
+)
 
 # One number as numpy and Python print it (also nan/inf).
 _NUMBER = re.compile(r"[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?|[-+]?nan|[-+]?inf")
@@ -57,7 +59,11 @@ class NumericChecker(doctest.OutputChecker):
 
 
 def _globs() -> dict:
-    return {"jax": jax, "jnp": jnp, "np": np, "so3": so3jax}
+    from so3jax import averaging, fitting
+
+    return {
+        "jax": jax, "jnp": jnp, "np": np, "so3": so3jax, "fitting": fitting, "averaging": averaging,
+    }  # fmt: skip
 
 
 def _run(module_name: str) -> tuple[int, int, str]:
@@ -94,12 +100,17 @@ def test_doc_pages(page):
 
 
 def _public_functions() -> dict[str, object]:
-    """Every public function: so3jax.NAME, so3jax.quat.NAME, so3jax.euler.NAME."""
+    """Every public function: so3jax.NAME, so3jax.quat.NAME, so3jax.euler.NAME and those
+    of the solver subpackages."""
+    from so3jax import averaging, fitting
+
     out = {}
     for prefix, namespace in [
         ("so3", so3jax),
         ("so3.quat", so3jax.quat),
         ("so3.euler", so3jax.euler),
+        ("fitting", fitting),
+        ("averaging", averaging),
     ]:
         for name, obj in vars(namespace).items():
             if not name.startswith("_") and inspect.isfunction(obj):

@@ -1,0 +1,64 @@
+"""Boundary checks of the solver entry points: shapes, counts and dtypes, at trace time.
+
+Every message names the function, the argument, the expected and the received shape.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+Trailing = Sequence[int | str]
+
+
+def _describe(trailing: Trailing) -> str:
+    return "(..., " + ", ".join(str(k) for k in trailing) + ")"
+
+
+def check_trailing(fn: str, arg: str, x: Array, trailing: Trailing) -> None:
+    """Raise ``ValueError`` unless the last axes of ``x`` match ``trailing`` (names
+    such as "n" match any size)."""
+    k = len(trailing)
+    got = tuple(x.shape[x.ndim - k :]) if x.ndim >= k else None
+    if got is None or any(
+        isinstance(w, int) and g != w for g, w in zip(got, trailing, strict=True)
+    ):
+        raise ValueError(
+            f"{fn}: expected {arg} of shape {_describe(trailing)}, got shape {tuple(x.shape)}"
+        )
+
+
+def check_same_count(fn: str, *args: tuple[str, Array, int]) -> None:
+    """Paired inputs must have the same number of samples on the given axis (not broadcast)."""
+    (name0, x0, axis0), *rest = args
+    for name, x, axis in rest:
+        if x.shape[axis] != x0.shape[axis0]:
+            raise ValueError(
+                f"{fn}: {name0} and {name} must have the same number of points, got shapes "
+                f"{tuple(x0.shape)} and {tuple(x.shape)}"
+            )
+
+
+def batch_shape(fn: str, arrays: Sequence[tuple[str, Array, int]]) -> tuple[int, ...]:
+    """The broadcast leading (batch) shape of arrays with ``k`` core axes each."""
+    shapes = [x.shape[: x.ndim - k] for _, x, k in arrays]
+    try:
+        return tuple(np.broadcast_shapes(*shapes))
+    except ValueError:
+        listed = ", ".join(f"{name} {tuple(x.shape)}" for name, x, _ in arrays)
+        raise ValueError(f"{fn}: the batch axes do not broadcast: {listed}") from None
+
+
+def work_dtype(fn: str, *arrays: Array) -> tuple[np.dtype, np.dtype]:
+    """(output dtype, compute dtype): the promoted floating dtype of the inputs (JAX's
+    default float for integers), computed in float32 if it is half precision."""
+    for x in arrays:
+        if jnp.issubdtype(x.dtype, jnp.complexfloating):
+            raise ValueError(f"{fn}: expected real input, got {x.dtype}")
+    floats = [x.dtype for x in arrays if jnp.issubdtype(x.dtype, jnp.floating)]
+    out = jnp.result_type(*floats) if floats else jnp.zeros((), float).dtype
+    work = jnp.dtype(jnp.float32) if jnp.dtype(out).itemsize < 4 else jnp.dtype(out)
+    return jnp.dtype(out), work

@@ -1,0 +1,307 @@
+"""View graphs: file loaders (g2o, EDGE3), synthetic graphs, and structure in jnp.
+
+Convention (g2o / gtsam between factors): R_i is body-to-world and the measurement of
+edge k = (i, j) is R_rel[k] ≈ R_i^T R_j.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+import so3jax as so3
+
+# ---------------------------------------------------------------------------
+# Structure of a graph, traceable
+# ---------------------------------------------------------------------------
+
+
+def component_labels(edges: Array, num_nodes: int) -> Array:
+    """The connected component of every node, labelled by its smallest node index.
+
+    Min-label propagation along the edges with pointer jumping (labels[labels]) in a
+    ``lax.while_loop``: traceable, a few rounds for well-connected graphs and at most
+    the graph's diameter. Isolated nodes are their own component.
+
+    Args:
+        edges: (m, 2) integer node indices in [0, num_nodes).
+        num_nodes: n.
+
+    Returns:
+        (n,) int32 labels; node a is the anchor of its component iff labels[a] == a.
+
+    Examples:
+        >>> print(averaging.component_labels(jnp.array([[0, 1], [3, 2], [1, 4]]), 6))
+        [0 0 2 2 0 5]
+    """
+    i, j = edges[:, 0], edges[:, 1]
+
+    def body(state):
+        labels, _ = state
+        low = jnp.minimum(labels[i], labels[j])
+        new = labels.at[i].min(low).at[j].min(low)
+        new = new[new]
+        return new, jnp.any(new != labels)
+
+    start = jnp.arange(num_nodes, dtype=jnp.int32)
+    labels, _ = jax.lax.while_loop(lambda s: s[1], body, (start, jnp.array(True)))
+    return labels
+
+
+# ---------------------------------------------------------------------------
+# Synthetic graphs
+# ---------------------------------------------------------------------------
+
+
+def _haar(rng: np.random.Generator, n: int) -> np.ndarray:
+    q = rng.normal(size=(n, 4))
+    return np.asarray(so3.quat.to_matrix(q / np.linalg.norm(q, axis=-1, keepdims=True)))
+
+
+class SyntheticGraph(NamedTuple):
+    """A graph with known rotations (NumPy, float64): edges (m, 2), R_rel (m, 3, 3) with
+    R_rel[k] ≈ R_i^T R_j, R_true (n, 3, 3), outlier (m,) bool."""
+
+    edges: np.ndarray
+    R_rel: np.ndarray
+    R_true: np.ndarray
+    outlier: np.ndarray
+
+
+def synthetic_graph(
+    num_nodes: int,
+    degree: float = 6.0,
+    noise_deg: float = 5.0,
+    outlier_fraction: float = 0.0,
+    seed: int = 0,
+) -> SyntheticGraph:
+    """A random graph with known rotations, noisy measurements and outliers.
+
+    Nodes: Haar-random rotations. Edges: a chain (i, i + 1) plus uniformly random pairs,
+    ``degree * n / 2`` edges in all. Measurements R_i^T R_j exp(e), e ~ N(0, s^2 I_3),
+    s = noise_deg / sqrt(3) (the rms noise angle is noise_deg); exactly
+    round(outlier_fraction m) edges (the chain included) replaced by Haar-random
+    rotations.
+
+    Examples:
+        >>> g = averaging.synthetic_graph(20, degree=4, seed=1)
+        >>> print(g.edges.shape, g.R_rel.shape, g.R_true.shape)
+        (40, 2) (40, 3, 3) (20, 3, 3)
+    """
+    rng = np.random.default_rng(seed)
+    R_true = _haar(rng, num_nodes)
+    m = max(int(degree * num_nodes / 2), num_nodes - 1)
+    chain = np.stack([np.arange(num_nodes - 1), np.arange(1, num_nodes)], axis=1)
+    extra = rng.integers(0, num_nodes, size=(2 * (m - len(chain)) + 16, 2))
+    extra = extra[extra[:, 0] != extra[:, 1]][: m - len(chain)]
+    edges = np.concatenate([chain, extra]).astype(np.int64)
+    return _measure(rng, edges, R_true, noise_deg, outlier_fraction)
+
+
+def _measure(
+    rng: np.random.Generator,
+    edges: np.ndarray,
+    R_true: np.ndarray,
+    noise_deg: float,
+    outlier_fraction: float,
+) -> SyntheticGraph:
+    i, j = edges[:, 0], edges[:, 1]
+    R_rel = np.swapaxes(R_true[i], -1, -2) @ R_true[j]
+    if noise_deg > 0:
+        e = rng.normal(scale=np.deg2rad(noise_deg) / np.sqrt(3), size=(len(edges), 3))
+        R_rel = R_rel @ np.asarray(so3.exp(e))
+    outlier = np.zeros(len(edges), dtype=bool)
+    outlier[rng.permutation(len(edges))[: round(outlier_fraction * len(edges))]] = True
+    if outlier.any():
+        R_rel[outlier] = _haar(rng, int(outlier.sum()))
+    return SyntheticGraph(edges, R_rel, R_true, outlier)
+
+
+# ---------------------------------------------------------------------------
+# Files: g2o and EDGE3 pose graphs
+# ---------------------------------------------------------------------------
+
+
+class PoseGraph(NamedTuple):
+    """A pose graph read from a file: edge k joins nodes edges[k] = (i, j).
+
+    ``R_rel[k]`` ≈ R_i^T R_j and ``t_rel[k]`` the translation of the measurement
+    T_i^-1 T_j; ``node_ids`` the file's ids of the n nodes (index -> id);
+    ``R_nodes`` the vertices' rotations (n, 3, 3), or None if the file has none.
+    """
+
+    edges: np.ndarray
+    R_rel: np.ndarray
+    t_rel: np.ndarray
+    num_nodes: int
+    node_ids: np.ndarray
+    R_nodes: np.ndarray | None
+
+
+def ypr_to_matrix(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """EDGE3/VERTEX3 angles (gtsam's ``Rot3::Ypr``): R = Rz(yaw) Ry(pitch) Rx(roll).
+
+    Examples:
+        >>> print(averaging.ypr_to_matrix(0.0, 0.0, np.pi / 2).round(6))
+        [[ 0. -1.  0.]
+         [ 1.  0.  0.]
+         [ 0.  0.  1.]]
+    """
+    R = so3.compose(so3.rz(yaw), so3.compose(so3.ry(pitch), so3.rx(roll)))
+    return np.asarray(R)
+
+
+# tag: (number of fields after the tag, kind)
+_FORMATS = {
+    "VERTEX_SE3:QUAT": (8, "vertex_quat"),
+    "EDGE_SE3:QUAT": (9, "edge_quat"),
+    "VERTEX3": (7, "vertex_ypr"),
+    "EDGE3": (8, "edge_ypr"),
+}
+_IGNORED = {"FIX"}
+# A quaternion whose norm is this far from 1 is not a rotation written with rounding.
+_QUAT_NORM_TOLERANCE = 1e-3
+
+
+def _parse_line(where: str, fields: list[str], line: str) -> tuple[str, list[int], np.ndarray]:
+    tag = fields[0]
+    if tag not in _FORMATS:
+        raise ValueError(f"{where}: unknown tag {tag!r} (expected one of {', '.join(_FORMATS)})")
+    count, kind = _FORMATS[tag]
+    if len(fields) - 1 < count:
+        raise ValueError(
+            f"{where}: {tag} needs {count} fields, got {len(fields) - 1}: {line.strip()!r}"
+        )
+    n_ids = 1 if kind.startswith("vertex") else 2
+    try:
+        ids = [int(s) for s in fields[1 : 1 + n_ids]]
+        vals = np.array([float(s) for s in fields[1 + n_ids : 1 + count]])
+    except ValueError as err:
+        raise ValueError(f"{where}: {tag} has a field that is not a number ({err})") from None
+    if any(not (0 <= k < 2**62) for k in ids):
+        raise ValueError(f"{where}: {tag} has a node id outside [0, 2^62): {ids}")
+    if not np.all(np.isfinite(vals)):
+        raise ValueError(f"{where}: {tag} has a non-finite value")
+    if kind.endswith("quat"):
+        q = vals[3:7]
+        top = np.max(np.abs(q))
+        norm = top * np.linalg.norm(q / top) if top > 0 else 0.0  # no underflow
+        if abs(norm - 1) > _QUAT_NORM_TOLERANCE:
+            raise ValueError(
+                f"{where}: {tag} has a quaternion of norm {norm:.3g}, not a rotation "
+                f"(expected 1 to within {_QUAT_NORM_TOLERANCE})"
+            )
+    return kind, ids, vals
+
+
+def _xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
+    return np.asarray(so3.quat.to_matrix(so3.quat.normalize(so3.quat.from_xyzw(q))))
+
+
+def load_pose_graph(path: str | os.PathLike) -> PoseGraph:
+    """Read a 3D pose graph: g2o ``VERTEX_SE3:QUAT``/``EDGE_SE3:QUAT`` or ``VERTEX3``/``EDGE3``.
+
+    Lines: ``EDGE_SE3:QUAT i j x y z qx qy qz qw [21 information entries]``,
+    ``VERTEX_SE3:QUAT id x y z qx qy qz qw``, ``EDGE3 i j x y z roll pitch yaw [21]``,
+    ``VERTEX3 id x y z roll pitch yaw``; the EDGE3 angles give
+    R = Rz(yaw) Ry(pitch) Rx(roll) (gtsam's ``Rot3::Ypr``). Edges measure T_i^-1 T_j.
+    Blank lines, ``#`` comments and ``FIX`` lines are skipped. Node ids are mapped to
+    indices 0..n-1 in increasing id order.
+
+    Raises:
+        ValueError naming the file and line: an unknown tag, a short line, a field that
+        is not a number, a non-finite value, a node id outside [0, 2^62), a
+        quaternion whose norm is not 1 (to 1e-3), text that is not UTF-8; or a file
+        without edges.
+
+    Examples:
+        >>> import os, tempfile
+        >>> path = os.path.join(tempfile.mkdtemp(), "two.g2o")
+        >>> _ = open(path, "w").write("EDGE_SE3:QUAT 4 7 1 0 0 0 0 0.7071068 0.7071068\\n")
+        >>> graph = averaging.load_pose_graph(path)
+        >>> print(graph.num_nodes, graph.node_ids, graph.edges)
+        2 [4 7] [[0 1]]
+    """
+    vertices: dict[int, tuple[str, np.ndarray]] = {}
+    edge_ids, edge_vals, edge_kinds = [], [], []
+    with open(path, "rb") as f:
+        raw_lines = f.read().splitlines()
+    for lineno, raw in enumerate(raw_lines, start=1):
+        try:
+            line = raw.decode("utf-8")
+        except UnicodeDecodeError as err:
+            raise ValueError(f"{path}:{lineno}: not UTF-8 text ({err.reason})") from None
+        fields = line.split()
+        if not fields or fields[0].startswith("#") or fields[0] in _IGNORED:
+            continue
+        kind, ids, vals = _parse_line(f"{path}:{lineno}", fields, line)
+        if kind.startswith("vertex"):
+            vertices[ids[0]] = (kind, vals)
+        else:
+            edge_ids.append(ids)
+            edge_vals.append(vals)
+            edge_kinds.append(kind)
+    if not edge_ids:
+        raise ValueError(f"{path}: no edges (EDGE_SE3:QUAT or EDGE3 lines) found")
+    ids = np.array(edge_ids, dtype=np.int64)
+    node_ids = np.union1d(np.unique(ids), np.array(sorted(vertices), dtype=np.int64))
+    edges = np.searchsorted(node_ids, ids)
+    vals = np.stack(edge_vals)
+    quat = np.array(edge_kinds) == "edge_quat"
+    R_rel = np.empty((len(vals), 3, 3))
+    if quat.any():
+        R_rel[quat] = _xyzw_to_matrix(vals[quat, 3:7])
+    if (~quat).any():
+        v = vals[~quat]
+        R_rel[~quat] = ypr_to_matrix(v[:, 3], v[:, 4], v[:, 5])
+    R_nodes = None
+    if vertices:
+        R_nodes = np.tile(np.eye(3), (len(node_ids), 1, 1))
+        for vid, (kind, vv) in vertices.items():
+            k = np.searchsorted(node_ids, vid)
+            if kind == "vertex_quat":
+                R_nodes[k] = _xyzw_to_matrix(vv[3:7])
+            else:
+                R_nodes[k] = ypr_to_matrix(vv[3], vv[4], vv[5])
+    return PoseGraph(edges, R_rel, vals[:, :3], len(node_ids), node_ids, R_nodes)
+
+
+def chain_rotations(edges: np.ndarray, R_rel: np.ndarray, num_nodes: int) -> np.ndarray:
+    """Compose the measurements along a breadth-first spanning tree from node 0.
+
+    R_0 = I, then R_j = R_i R_ij (or R_i = R_j R_ij^T against the edge direction), each
+    edge taken in file order. For noise-free edges this is the ground truth.
+
+    Returns:
+        (n, 3, 3) rotations (NumPy, float64); nodes not reached from 0 are NaN.
+
+    Examples:
+        >>> R = averaging.chain_rotations(np.array([[0, 1]]), so3.rz(0.5)[None], 2)
+        >>> print(np.allclose(R[1], so3.rz(0.5)))
+        True
+    """
+    edges = np.asarray(edges)
+    R_rel = np.asarray(R_rel, dtype=np.float64)
+    adjacency: list[list[tuple[int, int, bool]]] = [[] for _ in range(num_nodes)]
+    for k, (i, j) in enumerate(edges):
+        adjacency[i].append((j, k, True))
+        adjacency[j].append((i, k, False))
+    R = np.full((num_nodes, 3, 3), np.nan)
+    R[0] = np.eye(3)
+    seen = np.zeros(num_nodes, dtype=bool)
+    seen[0] = True
+    queue = deque([0])
+    while queue:
+        a = queue.popleft()
+        for b, k, forward in adjacency[a]:
+            if not seen[b]:
+                R[b] = R[a] @ (R_rel[k] if forward else R_rel[k].T)
+                seen[b] = True
+                queue.append(b)
+    return R

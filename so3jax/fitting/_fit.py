@@ -1,0 +1,381 @@
+r"""Pose fitting: rigid 3D-3D alignment and camera pose (PnP), batched.
+
+Both minimise a robust cost sum_i rho(w_i |r_i|^2) over a pose (R, t) with
+``LieLevenbergMarquardt`` (or ``LieGaussNewton``) in one ``optimistix.least_squares``
+call per problem; a batch is one ``jax.vmap`` of that call, in which every problem
+stops on its own test (a finished problem's state is frozen while the others go on).
+The entry points are compiled once, at module level: a second call with the same
+shapes, dtypes and options, eager or not, reuses the compiled solver.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+from jax import Array
+from jax.typing import ArrayLike
+
+import so3jax as so3
+
+from .._solvers.checks import batch_shape, check_same_count, check_trailing, work_dtype
+from .._solvers.results import RESULTS
+from .._solvers.robust import LossKind, RobustLoss, check_loss
+from ._lie import LieGaussNewton, LieLevenbergMarquardt
+from ._residuals import (
+    Reprojection,
+    default_in_front,
+    pinhole,
+    rigid_normal_equations,
+    rigid_residuals,
+)
+
+
+class FitOptions(eqx.Module):
+    """Options of ``fit_rigid`` and ``fit_camera_pose`` (immutable; hashable, so that a
+    repeated call with equal options reuses the compiled solver).
+
+    Attributes:
+        loss: robust loss on each point's squared residual norm: ``None`` (least
+            squares), ``"huber"``, ``"cauchy"``, ``"geman_mcclure"``, ``"l1"`` or
+            ``"l_half"`` (``so3jax.fitting.RobustLoss``).
+        loss_scale: the loss's scale c, in the residual's units (the points' units for
+            ``fit_rigid``, pixels for ``fit_camera_pose``).
+        solver: ``"levenberg_marquardt"`` (default; any start) or ``"gauss_newton"``
+            (fewer operations per step, for starts near the answer).
+        rtol, atol: stopping tolerances on the Gauss-Newton step (radians for the
+            rotation, relative to abs(t) plus absolute for the translation); None:
+            1e-10 in float64, 1e-5 in float32.
+        max_steps: iterations per problem (each one evaluates the residual once).
+    """
+
+    loss: LossKind = eqx.field(static=True, default=None)
+    loss_scale: float = 1.0
+    solver: Literal["levenberg_marquardt", "gauss_newton"] = eqx.field(
+        static=True, default="levenberg_marquardt"
+    )
+    rtol: float | None = None
+    atol: float | None = None
+    max_steps: int = eqx.field(static=True, default=100)
+
+    def __check_init__(self):
+        check_loss("FitOptions", self.loss)
+        if self.solver not in ("levenberg_marquardt", "gauss_newton"):
+            raise ValueError(
+                f"FitOptions: unknown solver {self.solver!r}; expected "
+                "'levenberg_marquardt' or 'gauss_newton'"
+            )
+
+
+class PoseFit(eqx.Module):
+    """The fitted poses of a batch of problems (every field has the batch shape in front).
+
+    Attributes:
+        R: rotations, shape (..., 3, 3).
+        t: translations, shape (..., 3).
+        result: per-problem outcome, a ``so3jax.fitting.RESULTS`` item: ``successful``,
+            ``nonlinear_max_steps_reached``, ``nonfinite``, ``underdetermined`` (too few
+            points, or collinear ones), ``invalid_start`` (R0 is not a rotation) or
+            ``behind_camera`` (``fit_camera_pose``: a cheirality failure).
+        steps: iterations taken (residual evaluations).
+        cost: final robust cost sum_i rho(w_i |r_i|^2).
+    """
+
+    R: Array
+    t: Array
+    result: RESULTS
+    steps: Array
+    cost: Array
+
+    @property
+    def success(self) -> Array:
+        """``result == RESULTS.successful``, shape (...)."""
+        return self.result == RESULTS.successful
+
+
+def default_tolerance(dtype) -> float:
+    """Stopping tolerance of the Gauss-Newton step: 1e-10 (float64), 1e-5 (float32)."""
+    return 1e-10 if jnp.dtype(dtype) == jnp.float64 else 1e-5
+
+
+def _solver(options: FitOptions, dtype, normal_equations: Callable):
+    rtol = default_tolerance(dtype) if options.rtol is None else options.rtol
+    atol = default_tolerance(dtype) if options.atol is None else options.atol
+    loss = RobustLoss(options.loss, jnp.asarray(options.loss_scale, dtype))
+    kind = LieLevenbergMarquardt if options.solver == "levenberg_marquardt" else LieGaussNewton
+    return kind(rtol, atol, loss=loss, normal_equations=normal_equations)
+
+
+def _collinear(X: Array, weights: Array) -> Array:
+    """True if the points of positive weight are fewer than 3 or lie on one line.
+
+    The test measures distances from the principal axis on the points themselves, not
+    on squared moments (whose rounding hides a width below sqrt(eps) of the length),
+    against 16 eps of the cloud's extent."""
+    used = weights > 0
+    count = jnp.sum(used)
+    w = used.astype(X.dtype)
+    centre = (w @ X) / jnp.maximum(count, 1).astype(X.dtype)
+    C = (X - centre[None, :]) * w[:, None]
+    _, vectors = jnp.linalg.eigh(C.T @ C)
+    axis = vectors[:, -1]
+    off_axis = C - (C @ axis)[:, None] * axis[None, :]
+    extent = jnp.max(jnp.abs(C))
+    width = jnp.max(jnp.abs(off_axis))
+    return (count < 3) | (width <= 16 * jnp.finfo(X.dtype).eps * extent)
+
+
+def _outcome(
+    sol, start_ok: Array, determined: Array, geometric: Callable, cost: Callable
+) -> PoseFit:
+    """The ``PoseFit`` of one solve, with the checks the solver cannot make itself.
+
+    Precedence: underdetermined data, then an invalid start, then the solver's own
+    outcome, then (for a converged fit only) the cheirality check."""
+    R, t = sol.value
+    result = RESULTS.promote(sol.result)
+    result = RESULTS.where(
+        (result != RESULTS.successful) | geometric(R, t), result, RESULTS.behind_camera
+    )
+    result = RESULTS.where(start_ok, result, RESULTS.invalid_start)
+    result = RESULTS.where(determined, result, RESULTS.underdetermined)
+    return PoseFit(R, t, result, sol.stats["num_steps"], cost((R, t)))
+
+
+def _robust_cost(residual_fn: Callable, args: tuple, loss: RobustLoss) -> Callable:
+    """y -> sum_k rho(|r_k|^2) of a residual function with (n, d) blocks."""
+
+    def cost(y):
+        r = residual_fn(y, args)
+        return jnp.sum(loss.rho(jnp.sum(r * r, axis=-1)))
+
+    return cost
+
+
+def _map_problems(one: Callable, arrays: list[tuple[Array | None, int]]) -> PoseFit:
+    """``one`` over the broadcast batch axes of its arguments (given with their number of
+    core axes; None stays None): one ``jax.vmap`` over the flattened batch."""
+    present = [(x, k) for x, k in arrays if x is not None]
+    batch = jnp.broadcast_shapes(*(x.shape[: x.ndim - k] for x, k in present))
+    flat = [
+        None
+        if x is None
+        else jnp.broadcast_to(x, batch + x.shape[x.ndim - k :]).reshape(
+            (-1,) + x.shape[x.ndim - k :]
+        )
+        for x, k in arrays
+    ]
+    if batch == ():
+        return one(*(None if x is None else x[0] for x in flat))
+    axes = [None if x is None else 0 for x in flat]
+    out = jax.vmap(one, in_axes=axes)(*flat)
+    return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), out)
+
+
+@eqx.filter_jit
+def _fit_rigid(P, Q, R0, t0, weights, options: FitOptions) -> PoseFit:
+    dtype = P.dtype
+    solver = _solver(options, dtype, rigid_normal_equations)
+
+    def one(P, Q, R0, t0, weights):
+        weights = jnp.ones(P.shape[0], dtype) if weights is None else weights
+        start_ok = jnp.array(True) if R0 is None else so3.is_rotation(R0)
+        if R0 is None:  # the weighted least-squares optimum (Kabsch/Umeyama)
+            _, R0, _ = so3.umeyama(Q, P, weights=weights, with_scale=False)
+        if t0 is None:  # the optimal translation for R0
+            total = jnp.maximum(jnp.sum(weights), jnp.finfo(dtype).tiny)
+            t0 = (weights @ Q - so3.apply(R0, weights @ P)) / total
+        args = (P, Q, weights)
+        sol = optx.least_squares(
+            rigid_residuals, solver, (R0, t0), args, max_steps=options.max_steps, throw=False
+        )
+        determined = ~_collinear(P, weights) & ~_collinear(Q, weights)
+        cost = _robust_cost(rigid_residuals, args, solver.loss)
+        return _outcome(sol, start_ok, determined, lambda R, t: jnp.array(True), cost)
+
+    return _map_problems(one, [(P, 2), (Q, 2), (R0, 2), (t0, 1), (weights, 1)])
+
+
+def _prepare_pose(name: str, dtype, n: int, R0, t0, weights):
+    """Check and cast the optional start and weights (None stays None)."""
+    if R0 is not None:
+        R0 = jnp.asarray(R0)
+        check_trailing(name, "R0", R0, (3, 3))
+        R0 = R0.astype(dtype)
+    if t0 is not None:
+        t0 = jnp.asarray(t0)
+        check_trailing(name, "t0", t0, (3,))
+        t0 = t0.astype(dtype)
+    if weights is not None:
+        weights = jnp.asarray(weights)
+        check_trailing(name, "weights", weights, (n,))
+        weights = weights.astype(dtype)
+    return R0, t0, weights
+
+
+def _check_batch(name: str, named: list[tuple[str, Array | None, int]]) -> None:
+    batch_shape(name, [(a, x, k) for a, x, k in named if x is not None])
+
+
+def _cast(fit: PoseFit, dtype) -> PoseFit:
+    return PoseFit(
+        fit.R.astype(dtype), fit.t.astype(dtype), fit.result, fit.steps, fit.cost.astype(dtype)
+    )
+
+
+def fit_rigid(
+    P: ArrayLike,
+    Q: ArrayLike,
+    R0: ArrayLike | None = None,
+    t0: ArrayLike | None = None,
+    *,
+    weights: ArrayLike | None = None,
+    options: FitOptions = FitOptions(),
+) -> PoseFit:
+    r"""Rigid 3D-3D alignment: argmin over (R, t) of sum_i rho(w_i |R p_i + t - q_i|^2).
+
+    With ``loss=None`` this is the least-squares problem that Kabsch/Umeyama solve in
+    closed form, and the default start is that closed form; robust losses (Huber,
+    Cauchy, ...) discount outliers. Levenberg-Marquardt on SO(3) x R^3
+    (``LieLevenbergMarquardt``), with each point's Jacobian [apply_jacobian(R, p_i), I]
+    in closed form.
+
+    Args:
+        P: source points, shape (..., n, 3).
+        Q: target points, shape (..., n, 3): the same n (batch axes broadcast).
+        R0: initial rotation, shape (..., 3, 3); default: the weighted closed form.
+        t0: initial translation, shape (..., 3); default: the optimal one for R0,
+            mean_w(Q) - R0 mean_w(P).
+        weights: per-point weights >= 0, shape (..., n): they multiply the squared
+            residual before the loss (an information weight); 0 masks a point. Default 1.
+        options: a ``FitOptions``.
+
+    Returns:
+        A ``PoseFit`` (R, t in the dtype of P; half precision is computed in float32).
+        Fewer than 3 points of positive weight, or collinear ones, leave the rotation
+        about their line free: ``underdetermined``.
+
+    Examples:
+        >>> P = jnp.array([[1.0, 0, 0], [0, 2, 0], [0, 0, 3], [1, 1, 1]])
+        >>> R = so3.rz(0.5)
+        >>> fit = fitting.fit_rigid(P, P @ R.T + jnp.array([[0.1, 0.2, 0.3]]))
+        >>> print(bool(fit.success), bool(jnp.allclose(fit.R, R, atol=1e-6)))
+        True True
+    """
+    name = "fit_rigid"
+    P, Q = jnp.asarray(P), jnp.asarray(Q)
+    check_trailing(name, "P", P, ("n", 3))
+    check_trailing(name, "Q", Q, ("n", 3))
+    check_same_count(name, ("P", P, -2), ("Q", Q, -2))
+    out_dtype, dtype = work_dtype(name, P, Q)
+    R0, t0, weights = _prepare_pose(name, dtype, P.shape[-2], R0, t0, weights)
+    _check_batch(
+        name, [("P", P, 2), ("Q", Q, 2), ("R0", R0, 2), ("t0", t0, 1), ("weights", weights, 1)]
+    )
+    fit = _fit_rigid(P.astype(dtype), Q.astype(dtype), R0, t0, weights, options)
+    return _cast(fit, out_dtype)
+
+
+@eqx.filter_jit
+def _fit_camera(X, uv, project, camera, R0, t0, weights, in_front, options: FitOptions) -> PoseFit:
+    dtype = X.dtype
+    residual = Reprojection(project)
+    solver = _solver(options, dtype, residual.normal_equations)
+
+    def one(X, uv, R0, t0, weights):
+        weights = jnp.ones(X.shape[0], dtype) if weights is None else weights
+        start_ok = jnp.array(True) if R0 is None else so3.is_rotation(R0)
+        R0 = so3.identity(dtype=dtype) if R0 is None else R0
+        if t0 is None:
+            # The centroid of X on the optical axis, 3 rms radii in front (+z).
+            centroid = jnp.mean(X, axis=0)
+            radius = jnp.sqrt(jnp.mean(jnp.sum((X - centroid[None, :]) ** 2, axis=-1)))
+            t0 = jnp.stack([0 * radius, 0 * radius, 3 * radius]) - so3.apply(R0, centroid)
+        args = (X, uv, camera, weights)
+        sol = optx.least_squares(
+            residual, solver, (R0, t0), args, max_steps=options.max_steps, throw=False
+        )
+        determined = (jnp.sum(weights > 0) >= 4) & ~_collinear(X, weights)
+
+        def visible(R, t):
+            return jnp.all(in_front(X @ R.T + t[None, :]) | (weights <= 0))
+
+        cost = _robust_cost(residual, args, solver.loss)
+        return _outcome(sol, start_ok, determined, visible, cost)
+
+    return _map_problems(one, [(X, 2), (uv, 2), (R0, 2), (t0, 1), (weights, 1)])
+
+
+def fit_camera_pose(
+    X: ArrayLike,
+    uv: ArrayLike,
+    project: Callable[[Array, Any], Array] = pinhole,
+    camera: Any = None,
+    R0: ArrayLike | None = None,
+    t0: ArrayLike | None = None,
+    *,
+    in_front: Callable[[Array], Array] | None = None,
+    weights: ArrayLike | None = None,
+    options: FitOptions = FitOptions(),
+) -> PoseFit:
+    r"""Camera pose from 2D-3D matches (PnP): argmin sum_i rho(w_i |pi(R X_i + t) - uv_i|^2).
+
+    X_cam = R X + t (world to camera), pi = ``project(., camera)``. Levenberg-Marquardt
+    on SO(3) x R^3 as in ``fit_rigid``; each point's Jacobian is d pi / dP (closed form
+    for ``pinhole`` and ``bal_project``, ``jax.jacfwd`` for other models) times
+    [apply_jacobian(R, X_i), I]. A problem succeeds only if it converged and every point
+    of positive weight ends in front of the camera (``in_front``): a pose that explains
+    the image with the scene behind the camera is ``behind_camera``, not a success.
+
+    Args:
+        X: world points, shape (..., n, 3).
+        uv: observed image points, shape (..., n, 2).
+        project: camera model ``project(P_cam (..., 3), camera) -> (..., 2)``, any
+            differentiable pointwise function; default ``pinhole``. It must be hashable
+            (a module-level function or an ``equinox.Module``): a new lambda per call
+            compiles the solver anew.
+        camera: the model's parameters (any pytree of arrays), shared by the batch (for
+            per-problem cameras, ``jax.vmap`` this function). ``pinhole``: (fx, fy, cx,
+            cy) or None (normalised coordinates); ``bal_project``: (f, k1, k2).
+        R0: initial rotation, shape (..., 3, 3); default identity.
+        t0: initial translation, shape (..., 3); default: the centroid of X on the
+            optical axis, 3 rms radii of the cloud in front of the camera (+z, as for
+            ``pinhole``; pass t0 for other models).
+        in_front: cheirality test on camera-frame points (..., 3) -> (...); default
+            ``pinhole_in_front`` for ``pinhole``, ``bal_in_front`` for ``bal_project``,
+            none for other models.
+        weights: per-point weights >= 0, shape (..., n), as in ``fit_rigid``.
+        options: a ``FitOptions`` (``loss_scale`` in the units of uv: pixels).
+
+    Returns:
+        A ``PoseFit`` in the dtype of X. Fewer than 4 points of positive weight, or
+        collinear world points, do not determine the pose: ``underdetermined``.
+
+    Examples:
+        >>> X = jnp.array([[0.0, 0, 5], [1, 0, 5], [0, 1, 6], [1, 1, 4], [-1, 0.5, 5]])
+        >>> K = jnp.array([500.0, 500, 320, 240])
+        >>> R, t = so3.ry(0.1), jnp.array([[0.1, 0.0, 0.2]])
+        >>> fit = fitting.fit_camera_pose(X, fitting.pinhole(X @ R.T + t, K), camera=K)
+        >>> print(bool(fit.success), bool(jnp.allclose(fit.R, R, atol=1e-4)))
+        True True
+    """
+    name = "fit_camera_pose"
+    X, uv = jnp.asarray(X), jnp.asarray(uv)
+    check_trailing(name, "X", X, ("n", 3))
+    check_trailing(name, "uv", uv, ("n", 2))
+    check_same_count(name, ("X", X, -2), ("uv", uv, -2))
+    out_dtype, dtype = work_dtype(name, X, uv)
+    R0, t0, weights = _prepare_pose(name, dtype, X.shape[-2], R0, t0, weights)
+    _check_batch(
+        name, [("X", X, 2), ("uv", uv, 2), ("R0", R0, 2), ("t0", t0, 1), ("weights", weights, 1)]
+    )
+    if camera is not None:
+        camera = jax.tree_util.tree_map(lambda c: jnp.asarray(c).astype(dtype), camera)
+    in_front = default_in_front(project) if in_front is None else in_front
+    fit = _fit_camera(X.astype(dtype), uv.astype(dtype), project, camera, R0, t0, weights,
+                      in_front, options)  # fmt: skip
+    return _cast(fit, out_dtype)

@@ -1,0 +1,432 @@
+r"""Least squares on rotations inside optimistix: Gauss-Newton and Levenberg-Marquardt on SO(3).
+
+optimistix updates its unknown by addition, y + step, which a rotation matrix does not
+allow. The solvers here are ``optimistix.AbstractLeastSquaresSolver`` s whose unknown
+``y`` is any pytree of rotation matrices and ordinary arrays, e.g. a pose ``(R, t)``.
+Each step works in the tangent space at the current point: the residual is linearised
+as a function of a flat tangent vector delta, through the retraction
+
+    R <- exp(w) R = ``so3jax.lplus(R, w)``  (rotation leaves, w in the world frame),
+    x <- x + dx                            (every other leaf),
+
+at delta = 0, where d/dw [exp(w) R p] = -[R p]x = ``so3jax.apply_jacobian(R, p)``
+exactly: the linearisation is exact at every iterate, so there is no outer re-centring
+loop. optimistix's own descents and searches then act on delta unchanged (they only
+ever see tangent vectors): ``LieLevenbergMarquardt`` is ``DampedNewtonDescent`` with a
+classical trust region, ``LieGaussNewton`` is ``NewtonDescent`` with step size 1, as in
+``optimistix.LevenbergMarquardt`` and ``optimistix.GaussNewton``. The step is taken by
+the retraction instead of addition; that is the one change to optimistix's Gauss-Newton
+loop (``optimistix/_solver/gauss_newton.py``), which this module follows line by line.
+
+Each linearisation forms the normal equations H = J^T W J, g = J^T W r of the (robust)
+cost sum_k rho(|r_k|^2) with the IRLS weights W = rho'(|r_k|^2) frozen (the gradient g
+is exact; H is the Gauss-Newton approximation) and solves them by Cholesky: the tangent
+is small (6 for a pose), so the dense k x k system is the cheap part. J comes from
+``jax.jacfwd`` (or ``jacrev``, ``options={"jac": "bwd"}``) of the residual in the chart,
+or from a closed form given as ``normal_equations=`` (used by ``fit_rigid`` and
+``fit_camera_pose``).
+
+Stopping rule: a point is converged when its Gauss-Newton step H^-1 g, proposed and not
+taken, is below ``atol + rtol * scale`` in ``norm`` (scale 1 for angles, abs(y) for the
+other leaves): a gradient test that needs no cost comparison, so that float32 solves
+stop cleanly at the rounding level. The trust region compares costs only to accept
+steps, and accepts a step whose predicted reduction is itself below the rounding of the
+cost (the comparison cannot decide it; the Gauss-Newton model can).
+
+Residual blocks and the robust loss: ``fn`` returns a pytree of arrays; in a leaf of
+two or more axes each row along the last axis is one residual block r_k (a 3D point
+difference, a 2D reprojection error), in a leaf of at most one axis each entry is one.
+
+Limitations: the tangent is a dense vector (the normal equations are k x k), meant for
+poses, rigs and calibrations, not for thousands of unknowns (``so3jax.averaging`` has
+its own sparse solver). Differentiating through the solve needs
+``adjoint=optimistix.RecursiveCheckpointAdjoint()``: the default implicit adjoint
+assumes a Euclidean stationary point.
+
+References:
+    Solà, Deray, Atchuthan, "A micro Lie theory for state estimation in robotics",
+    arXiv:1812.01537 (2018): retractions and Jacobians on Lie groups.
+    Madsen, Nielsen, Tingleff, "Methods for non-linear least squares problems" (2004),
+    Sec. 3.2: the initial damping tau * max(diag(J^T J)).
+"""
+
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import optimistix as optx
+from equinox import AbstractVar
+from jax import Array
+from jaxtyping import Bool, Int, PyTree, Scalar
+
+import so3jax as so3
+
+from .._solvers.robust import RobustLoss
+
+NormalEquations = Callable[[Any, Any, RobustLoss], tuple[Array, Array, Array]]
+
+
+def _rotation_flags(y: PyTree[Array], rotations: Any) -> list[bool]:
+    leaves = jax.tree_util.tree_leaves(y)
+    if rotations is None:
+        return [x.ndim >= 2 and x.shape[-2:] == (3, 3) for x in leaves]
+    flags = jax.tree_util.tree_leaves(rotations)
+    if len(flags) != len(leaves):
+        raise ValueError(
+            f"rotations: expected one flag per leaf of y ({len(leaves)}), got {len(flags)}"
+        )
+    return [bool(f) for f in flags]
+
+
+def tangent_size(y: PyTree[Array], rotations: Any = None) -> int:
+    """Dimension k of the tangent space at y: 3 per rotation, one per other entry.
+
+    Examples:
+        >>> print(fitting.tangent_size((so3.identity(), jnp.zeros(3))))
+        6
+    """
+    leaves = jax.tree_util.tree_leaves(y)
+    flags = _rotation_flags(y, rotations)
+    return sum(x.size // 3 if rot else x.size for x, rot in zip(leaves, flags, strict=True))
+
+
+def retract(y: PyTree[Array], delta: Array, rotations: Any = None) -> PyTree[Array]:
+    r"""Move y along a flat tangent vector: R <- exp(w) R, x <- x + dx, leaf by leaf.
+
+    Args:
+        y: a pytree of rotation matrices (..., 3, 3) and other arrays.
+        delta: shape (k,), k = ``tangent_size(y)``; for each leaf in pytree order, its
+            rotation vectors (world frame, radians) or its increments, flattened.
+        rotations: which leaves are rotations: a pytree of bools with y's structure,
+            or None for every leaf whose last two axes are (3, 3).
+
+    Returns:
+        The moved pytree, same structure, shapes and dtypes as y.
+
+    Examples:
+        >>> R, t = fitting.retract((so3.identity(), jnp.zeros(3)), jnp.array([0, 0, 0.5, 1, 2, 3]))
+        >>> print(so3.log(R), t)
+        [0.  0.  0.5] [1. 2. 3.]
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(y)
+    moved, start = [], 0
+    for x, rot in zip(leaves, _rotation_flags(y, rotations), strict=True):
+        size = x.size // 3 if rot else x.size
+        part = delta[start : start + size]
+        if rot:
+            moved.append(so3.lplus(x, part.reshape(x.shape[:-1])))
+        else:
+            moved.append(x + part.reshape(x.shape))
+        start += size
+    return jax.tree_util.tree_unflatten(treedef, moved)
+
+
+def _tangent_scale(y: PyTree[Array], rotations: Any) -> Array:
+    """Per-coordinate scale of the relative tolerance: 1 for angles, abs(x) otherwise."""
+    parts = []
+    for x, rot in zip(jax.tree_util.tree_leaves(y), _rotation_flags(y, rotations), strict=True):
+        parts.append(jnp.ones(x.size // 3, x.dtype) if rot else jnp.abs(x).ravel())
+    return jnp.concatenate(parts)
+
+
+def normal_equations(
+    residual: PyTree[Array], jac: PyTree[Array], loss: RobustLoss
+) -> tuple[Array, Array, Array]:
+    """The IRLS normal equations of residual blocks and their Jacobians.
+
+    Args:
+        residual: a pytree of residual arrays (blocks as in the module docstring).
+        jac: their Jacobians, leaf by leaf the residual's shape plus a trailing tangent
+            axis of size k.
+        loss: the robust loss of the blocks.
+
+    Returns:
+        (0.5 sum_k rho(s_k), g = J^T W r, H = J^T W J), W = rho'(s_k) per block;
+        shapes (), (k,), (k, k).
+
+    Examples:
+        >>> r, J = jnp.array([[1.0, 0.0]]), jnp.array([[[1.0], [2.0]]])
+        >>> half_cost, g, H = fitting.normal_equations(r, J, fitting.RobustLoss())
+        >>> print(half_cost, g, H)
+        0.5 [1.] [[5.]]
+    """
+    half_cost, grad, hess = 0.0, 0.0, 0.0
+    for r, J in zip(
+        jax.tree_util.tree_leaves(residual), jax.tree_util.tree_leaves(jac), strict=True
+    ):
+        block = r.shape[-1] if r.ndim >= 2 else 1
+        r = r.reshape(-1, block)
+        s = jnp.sum(r * r, axis=-1)
+        # Two-dimensional products: XLA's CPU dot is much faster on (m, k) than on the
+        # (blocks, d, k) form.
+        J = J.reshape(r.size, J.shape[-1])
+        if loss.kind is None:
+            half_cost = half_cost + 0.5 * jnp.sum(s)
+            WJ = J
+        else:
+            half_cost = half_cost + 0.5 * jnp.sum(loss.rho(s))
+            WJ = J * jnp.repeat(loss.weight(s), block)[:, None]
+        grad = grad + WJ.T @ r.reshape(-1)
+        hess = hess + WJ.T @ J
+    return jnp.asarray(half_cost), jnp.asarray(grad), jnp.asarray(hess)
+
+
+def _function_info(half_cost, grad, hess) -> Any:
+    operator = lx.MatrixLinearOperator(hess, lx.positive_semidefinite_tag)
+    return optx.FunctionInfo.EvalGradHessian(half_cost, grad, operator)
+
+
+class _TrustRegionState(eqx.Module):
+    step_size: Scalar
+
+
+class _TrustRegion(optx.ClassicalTrustRegion):
+    """optimistix's classical trust region (same constants) for tangent-space steps.
+
+    Three changes: the step size (1 / damping) is kept in y's dtype (the stock search
+    makes it float64 under x64, which breaks float32 solves); the first one is
+    1 / (tau max diag H) at the start point, so the damping is in the cost's units;
+    and a step whose predicted reduction is within rounding of the cost is accepted
+    (and treated as good), since the cost comparison cannot judge it.
+    """
+
+    tau: float = 1e-3
+
+    def init(self, y, f_info_struct) -> _TrustRegionState:
+        return _TrustRegionState(jnp.ones((), y.dtype))
+
+    def step(self, first_step, y, y_eval, f_info: Any, f_eval_info: Any, state):
+        dtype = y.dtype
+        predicted = self.predict_reduction(y_eval - y, f_info)
+        cost, cost_eval = f_info.as_min(), f_eval_info.as_min()
+        change = cost_eval - cost
+        rounding = 16 * jnp.finfo(dtype).eps * jnp.abs(cost) + jnp.finfo(dtype).tiny
+        in_rounding = (jnp.abs(predicted) <= rounding) & jnp.isfinite(cost_eval)
+        accept = (change <= self.low_cutoff * predicted) | in_rounding | first_step
+        good = ((change < self.high_cutoff * predicted) & (predicted < 0)) | in_rounding
+        good = good & ~first_step
+        factor = jnp.where(good, self.high_constant, 1.0)
+        factor = jnp.where(accept, factor, self.low_constant)
+        step_size = (factor * state.step_size).astype(dtype)
+        damping = self.tau * jnp.max(jnp.diagonal(f_eval_info.hessian.as_matrix()))
+        usable = jnp.isfinite(damping) & (damping > 0)
+        initial = jnp.where(usable, 1 / jnp.where(usable, damping, 1), 1).astype(dtype)
+        step_size = jnp.where(first_step, initial, step_size)
+        return step_size, accept, optx.RESULTS.successful, _TrustRegionState(step_size)
+
+
+class _LieState(eqx.Module):
+    first_step: Bool[Array, ""]
+    y_eval: Any
+    step: Array
+    search_state: Any
+    f_info: Any  # optx.FunctionInfo.EvalGradHessian at y
+    aux: Any
+    descent_state: Any
+    newton: Array
+    converged: Bool[Array, ""]
+    result: optx.RESULTS
+    num_accepted_steps: Int[Array, ""]
+
+
+class AbstractLieGaussNewton(optx.AbstractLeastSquaresSolver):
+    """Gauss-Newton-type least squares over rotations and arrays (see the module docstring).
+
+    Subclasses provide ``rtol``, ``atol``, ``norm``, ``descent``, ``search``, ``loss``,
+    ``normal_equations`` and ``rotations``. Supports ``options={"jac": "fwd" | "bwd"}``.
+    """
+
+    rtol: AbstractVar[float]
+    atol: AbstractVar[float]
+    norm: AbstractVar[Callable[[PyTree], Scalar]]
+    descent: AbstractVar[optx.AbstractDescent]
+    search: AbstractVar[optx.AbstractSearch]
+    loss: AbstractVar[RobustLoss]
+    normal_equations: AbstractVar[NormalEquations | None]
+    rotations: AbstractVar[Any]
+
+    def _linearise(self, fn, y, args, options):
+        """Cost, gradient and Gauss-Newton Hessian at y in tangent coordinates, and aux."""
+        if self.normal_equations is not None:
+            _, aux = fn(y, args)  # aux only: XLA drops the unused residual
+            return _function_info(*self.normal_equations(y, args, self.loss)), aux
+        leaves = jax.tree_util.tree_leaves(y)
+        zero = jnp.zeros(tangent_size(y, self.rotations), leaves[0].dtype)
+
+        def chart(delta):
+            return fn(retract(y, delta, self.rotations), args)
+
+        if options.get("jac", "fwd") == "bwd":
+            jac, _ = jax.jacrev(chart, has_aux=True)(zero)
+            residual, aux = chart(zero)
+        else:
+            residual, linear, aux = jax.linearize(chart, zero, has_aux=True)
+            basis = jnp.eye(zero.size, dtype=zero.dtype)
+            jac = jax.vmap(linear, out_axes=-1)(basis)
+        return _function_info(*normal_equations(residual, jac, self.loss)), aux
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags) -> _LieState:
+        leaves = jax.tree_util.tree_leaves(y)
+        zero = jnp.zeros(tangent_size(y, self.rotations), leaves[0].dtype)
+        f_info_struct, _ = eqx.filter_eval_shape(self._linearise, fn, y, args, options)
+        f_info = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), f_info_struct)
+        return _LieState(
+            first_step=jnp.array(True),
+            y_eval=y,
+            step=zero,
+            search_state=self.search.init(zero, f_info_struct),
+            f_info=f_info,
+            aux=jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), aux_struct),
+            descent_state=self.descent.init(zero, f_info_struct),
+            newton=zero,
+            converged=jnp.array(False),
+            result=optx.RESULTS.successful,
+            num_accepted_steps=jnp.array(0, jnp.int32),
+        )
+
+    def step(self, fn, y, args, options, state, tags):
+        zero = jnp.zeros_like(state.step)
+        f_eval_info, aux_eval = self._linearise(fn, state.y_eval, args, options)
+        step_size, accept, search_result, search_state = self.search.step(
+            state.first_step, zero, state.step, state.f_info, f_eval_info, state.search_state
+        )
+
+        def accepted(descent_state):
+            descent_state = self.descent.query(zero, f_eval_info, descent_state)
+            # The stopping test: the Gauss-Newton step at the new point, not taken.
+            newton = lx.linear_solve(
+                f_eval_info.hessian, f_eval_info.grad, lx.Cholesky(), throw=False
+            ).value
+            scale = self.atol + self.rtol * _tangent_scale(state.y_eval, self.rotations)
+            finite_cost = jnp.isfinite(f_eval_info.f)
+            solvable = jnp.all(jnp.isfinite(newton))
+            converged = self.norm(newton / scale) < 1
+            result = optx.RESULTS.where(
+                finite_cost,
+                optx.RESULTS.where(solvable, optx.RESULTS.successful, optx.RESULTS.singular),
+                optx.RESULTS.nonfinite,
+            )
+            return state.y_eval, f_eval_info, aux_eval, descent_state, newton, converged, result
+
+        def rejected(descent_state):
+            unchanged = (y, state.f_info, state.aux, descent_state, state.newton)
+            return unchanged + (jnp.array(False), optx.RESULTS.successful)
+
+        y, f_info, aux, descent_state, newton, converged, result = jax.lax.cond(
+            accept, accepted, rejected, state.descent_state
+        )
+        delta, descent_result = self.descent.step(step_size, descent_state)
+        result = optx.RESULTS.where(
+            result == optx.RESULTS.successful,
+            optx.RESULTS.where(
+                search_result == optx.RESULTS.successful, descent_result, search_result
+            ),
+            result,
+        )
+        new_state = _LieState(
+            first_step=jnp.array(False),
+            y_eval=retract(y, delta, self.rotations),
+            step=delta,
+            search_state=search_state,
+            f_info=f_info,
+            aux=aux,
+            descent_state=descent_state,
+            newton=newton,
+            converged=converged,
+            result=result,
+            num_accepted_steps=state.num_accepted_steps + accept.astype(jnp.int32),
+        )
+        return y, new_state, aux
+
+    def terminate(self, fn, y, args, options, state, tags):
+        return state.converged | (state.result != optx.RESULTS.successful), state.result
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        # The Gauss-Newton step of the stopping test, computed and not yet taken: taking
+        # it costs nothing and leaves y O(rate * tol) from the minimum instead of O(tol).
+        done = state.converged & (result == optx.RESULTS.successful)
+        final = retract(y, -state.newton, self.rotations)
+        y = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), final, y)
+        return y, aux, {"num_accepted_steps": state.num_accepted_steps}
+
+
+class LieGaussNewton(AbstractLieGaussNewton):
+    """Gauss-Newton over rotations and arrays: ``optimistix.NewtonDescent``, step size 1.
+
+    Fast and exact near a minimum; from far starts it can overshoot (no step control):
+    prefer ``LieLevenbergMarquardt`` unless the start is known to be good.
+    """
+
+    rtol: float
+    atol: float
+    norm: Callable[[PyTree], Scalar]
+    descent: optx.NewtonDescent
+    search: optx.LearningRate
+    loss: RobustLoss
+    normal_equations: NormalEquations | None = eqx.field(static=True)
+    rotations: Any = eqx.field(static=True)
+
+    def __init__(
+        self,
+        rtol: float,
+        atol: float,
+        norm: Callable[[PyTree], Scalar] = optx.max_norm,
+        *,
+        loss: RobustLoss = RobustLoss(),
+        normal_equations: NormalEquations | None = None,
+        rotations: Any = None,
+    ):
+        self.rtol, self.atol, self.norm = rtol, atol, norm
+        self.descent = optx.NewtonDescent(linear_solver=lx.Cholesky())
+        self.search = optx.LearningRate(1.0)
+        self.loss, self.normal_equations, self.rotations = loss, normal_equations, rotations
+
+
+class LieLevenbergMarquardt(AbstractLieGaussNewton):
+    """Levenberg-Marquardt over rotations and arrays.
+
+    ``optimistix.DampedNewtonDescent`` (solves (H + lambda I) delta = -g by Cholesky,
+    lambda = 1 / step size) with a classical trust region whose first damping is
+    ``tau`` max diag H.
+
+    Args:
+        rtol, atol: stopping tolerances on the Gauss-Newton step (module docstring).
+        norm: norm of the scaled step in the stopping test (default: max norm).
+        loss: robust loss on the residual blocks (default: least squares).
+        normal_equations: optional closed form of the linearisation,
+            ``normal_equations(y, args, loss) -> (0.5 cost, g, H)`` in the tangent
+            coordinates at y (as in ``retract``), e.g. ``normal_equations(*jac(y, args),
+            loss)`` from a closed-form Jacobian; ``fn`` then only gives the aux output.
+            Default: ``jax.jacfwd`` of ``fn`` through ``retract``. It must be hashable
+            (a module-level function, or a method of an ``equinox.Module``).
+        rotations: which leaves of y are rotations (see ``retract``).
+        tau: initial damping relative to the largest diagonal entry of J^T J.
+    """
+
+    rtol: float
+    atol: float
+    norm: Callable[[PyTree], Scalar]
+    descent: optx.DampedNewtonDescent
+    search: _TrustRegion
+    loss: RobustLoss
+    normal_equations: NormalEquations | None = eqx.field(static=True)
+    rotations: Any = eqx.field(static=True)
+
+    def __init__(
+        self,
+        rtol: float,
+        atol: float,
+        norm: Callable[[PyTree], Scalar] = optx.max_norm,
+        *,
+        loss: RobustLoss = RobustLoss(),
+        normal_equations: NormalEquations | None = None,
+        rotations: Any = None,
+        tau: float = 1e-3,
+    ):
+        self.rtol, self.atol, self.norm = rtol, atol, norm
+        self.descent = optx.DampedNewtonDescent(linear_solver=lx.Cholesky())
+        self.search = _TrustRegion(tau=tau)
+        self.loss, self.normal_equations, self.rotations = loss, normal_equations, rotations

@@ -1,0 +1,494 @@
+"""so3jax.averaging against independent oracles.
+
+Oracles: scipy ``Rotation`` for the residuals, plain JAX autodiff of the costs for the
+stationarity of the solution, noise-free graphs with known rotations, NumPy-written
+quaternion and Euler conversions for the loaders, gtsam's own parser and data.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+import so3jax as so3
+from so3jax import averaging
+
+from helpers import random_rotations
+
+# Graphs of the same size share their compiled solver; m = 117 edges is not a multiple
+# of 4, so the sharded solve pads.
+N, DEGREE = 30, 7.8
+
+pytestmark = pytest.mark.usefixtures("standard_promotion")
+
+
+def _gauge_free_error(R, R_true) -> np.ndarray:
+    """Angles (rad) between R_i and R_true_0^T R_true_i (the gauge R_0 = I), via scipy."""
+    target = np.swapaxes(R_true[0], -1, -2) @ R_true
+    rel = np.swapaxes(np.asarray(R, np.float64), -1, -2) @ target
+    return Rotation.from_matrix(rel.reshape(-1, 3, 3)).magnitude().reshape(rel.shape[:-2])
+
+
+# ---------------------------------------------------------------------------
+# Residuals and their Jacobians
+# ---------------------------------------------------------------------------
+
+
+def _edge_case_graph(dtype):
+    """Two nodes per edge, with errors E = I, 1e-9 rad, pi - 1e-4 and random ones."""
+    targets = [np.eye(3), Rotation.from_rotvec([1e-9, 0, 0]).as_matrix()]
+    targets += [Rotation.from_rotvec([0, 0, np.pi - 1e-4]).as_matrix()]
+    targets += list(random_rotations(5, seed=12))
+    E = np.stack(targets)
+    m = len(E)
+    R = random_rotations(2 * m, seed=11)
+    edges = np.arange(2 * m).reshape(m, 2)
+    # R_i R_k R_j^T = E_k  =>  R_k = R_i^T E_k R_j.
+    R_rel = np.swapaxes(R[0::2], -1, -2) @ E @ R[1::2]
+    return [jnp.asarray(x, dtype) for x in (R, R_rel)], jnp.asarray(edges), E
+
+
+def test_residual_values_against_scipy():
+    (R, R_rel), edges, E = _edge_case_graph(np.float64)
+    r = np.asarray(averaging.edge_residuals(R, edges, R_rel))
+    np.testing.assert_allclose(r, Rotation.from_matrix(E).as_rotvec(), atol=1e-12)
+    theta = np.asarray(averaging.edge_angles(R, edges, R_rel))
+    np.testing.assert_allclose(theta, Rotation.from_matrix(E).magnitude(), atol=1e-12)
+    frob = np.sum((np.asarray(R[0::2] @ R_rel) - np.asarray(R[1::2])) ** 2)
+    cost = float(averaging.chordal_cost(R, edges, R_rel, jnp.ones(len(E))))
+    np.testing.assert_allclose(cost, frob, rtol=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["jacfwd", "jacrev"])
+def test_residual_jacobians_are_the_inverse_lie_jacobians(dtype, mode):
+    """d r_k / d a_i = J_l^-1(r_k), d r_k / d b_j = -J_r^-1(r_k) under R <- exp(a) R."""
+    (R, R_rel), edges, _ = _edge_case_graph(dtype)
+    n = R.shape[0]
+
+    def residual(delta):
+        return averaging.edge_residuals(so3.lplus(R, delta), edges, R_rel)
+
+    J = getattr(jax, mode)(residual)(jnp.zeros((n, 3), dtype))  # (m, 3, n, 3)
+    r = averaging.edge_residuals(R, edges, R_rel)
+    m = r.shape[0]
+    J_i = J[jnp.arange(m), :, edges[:, 0], :]
+    J_j = J[jnp.arange(m), :, edges[:, 1], :]
+    tol = 1e-10 if dtype == np.float64 else 2e-5
+    # Row 2 is a rotation by pi - 1e-4, where the inverse Jacobians grow like 1 / (pi - t)
+    # and float32 loses digits in autodiff.
+    atol = np.where(np.arange(m) == 2, 1e3 * tol, tol)[:, None, None]
+    np.testing.assert_array_less(
+        np.abs(np.asarray(J_i - so3.left_jacobian_inverse(r))), atol + 0 * np.asarray(J_i)
+    )
+    np.testing.assert_array_less(
+        np.abs(np.asarray(J_j + so3.right_jacobian_inverse(r))), atol + 0 * np.asarray(J_j)
+    )
+
+
+# ---------------------------------------------------------------------------
+# Solver
+# ---------------------------------------------------------------------------
+
+
+def test_noise_free_graph_recovered_by_chordal_init(dtype):
+    data = averaging.synthetic_graph(N, degree=DEGREE, noise_deg=0.0, seed=4)
+    options = averaging.AveragingOptions(refine=False)
+    sol = averaging.average_rotations(data.edges, data.R_rel.astype(dtype), N, options=options)
+    assert sol.R.dtype == dtype and sol.R.shape == (N, 3, 3)
+    assert bool(sol.success)
+    err = _gauge_free_error(sol.R, data.R_true)
+    assert err.max() < (1e-10 if dtype == np.float64 else 2e-5), err.max()
+    np.testing.assert_array_equal(np.asarray(sol.R[0]), np.eye(3))  # the gauge
+
+
+def _cost_gradient(R, edges, R_rel, cost):
+    """Gradient of the cost in right-perturbation coordinates, by plain JAX autodiff."""
+    i, j = edges[:, 0], edges[:, 1]
+
+    def f(d):
+        Rd = R @ so3.exp(d)
+        if cost == "geodesic":
+            return jnp.sum(so3.log(jnp.swapaxes(Rd[i] @ R_rel, -1, -2) @ Rd[j]) ** 2)
+        return jnp.sum((Rd[i] @ R_rel - Rd[j]) ** 2)  # the Frobenius form
+
+    return jax.jit(jax.grad(f))(jnp.zeros((R.shape[0], 3), R.dtype))
+
+
+@pytest.mark.parametrize("cost", ["geodesic", "chordal"])
+@pytest.mark.parametrize("linear_solver", ["direct", "cg"])
+def test_refinement_is_a_stationary_point(cost, linear_solver):
+    data = averaging.synthetic_graph(N, degree=DEGREE, noise_deg=3.0, seed=5)
+    edges, R_rel = jnp.asarray(data.edges), jnp.asarray(data.R_rel)
+    options = averaging.AveragingOptions(cost=cost, linear_solver=linear_solver)
+    sol = averaging.average_rotations(edges, R_rel, N, options=options)
+    assert bool(sol.success)
+    g_init = np.linalg.norm(_cost_gradient(sol.R_init, edges, R_rel, cost)[1:])
+    g = np.linalg.norm(_cost_gradient(sol.R, edges, R_rel, cost)[1:])  # node 0 is fixed
+    assert g < 1e-8 * max(g_init, 1.0), (g, g_init)
+    history = np.asarray(sol.history)
+    assert history[int(sol.iterations)] <= history[0]
+    assert np.rad2deg(np.median(_gauge_free_error(sol.R, data.R_true))) < 4.0
+
+
+def test_direct_and_iterative_solves_agree():
+    data = averaging.synthetic_graph(N, degree=DEGREE, noise_deg=3.0, outlier_fraction=0.1, seed=6)
+    sols = [
+        averaging.average_rotations(
+            data.edges, data.R_rel, N,
+            options=averaging.AveragingOptions(loss="cauchy", linear_solver=method),
+        )
+        for method in ("direct", "cg")
+    ]  # fmt: skip
+    np.testing.assert_allclose(np.asarray(sols[0].R), np.asarray(sols[1].R), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(sols[0].R_init), np.asarray(sols[1].R_init), atol=1e-9)
+    assert int(sols[0].linear_steps) == 0 < int(sols[1].linear_steps)
+
+
+def test_float32_solve_keeps_dtype():
+    data = averaging.synthetic_graph(N, degree=DEGREE, noise_deg=2.0, seed=6)
+    sol = averaging.average_rotations(data.edges, data.R_rel.astype(np.float32), N)
+    assert sol.R.dtype == np.float32 and sol.cost.dtype == np.float32
+    assert bool(sol.success)
+    assert np.rad2deg(np.median(_gauge_free_error(sol.R, data.R_true))) < 3.0
+
+
+def test_robust_mode_rejects_30_percent_outliers():
+    data = averaging.synthetic_graph(N, degree=DEGREE, noise_deg=2.0, outlier_fraction=0.3, seed=7)
+    assert abs(data.outlier.mean() - 0.3) < 0.01
+    least_squares = averaging.average_rotations(data.edges, data.R_rel, N)
+    options = averaging.AveragingOptions(loss="geman_mcclure")
+    robust = averaging.average_rotations(data.edges, data.R_rel, N, options=options)
+    err_ls = np.rad2deg(_gauge_free_error(least_squares.R, data.R_true))
+    err_rob = np.rad2deg(_gauge_free_error(robust.R, data.R_true))
+    # Nodes whose edges are mostly outliers cannot be recovered by any method; judge
+    # the nodes with a majority of inlier edges.
+    edges, outlier = data.edges, data.outlier
+    incident = (edges[:, 0, None] == np.arange(N)) | (edges[:, 1, None] == np.arange(N))
+    good = (incident & ~outlier[:, None]).sum(0) > (incident & outlier[:, None]).sum(0)
+    assert good.sum() >= 0.8 * N
+    # The oracle: least squares on the inlier edges alone.
+    oracle = averaging.average_rotations(
+        data.edges, data.R_rel, N, weights=(~outlier).astype(float)
+    )
+    err_oracle = np.rad2deg(_gauge_free_error(oracle.R, data.R_true))
+    assert np.median(err_rob[good]) < 1.1 * np.median(err_oracle[good]), (err_rob, err_oracle)
+    assert err_rob[good].max() < 5.0, err_rob
+    assert np.median(err_ls[good]) > 10.0, err_ls
+    # The final weights single out the outliers among the edges between good nodes.
+    w = np.asarray(robust.weights)
+    between_good = good[edges[:, 0]] & good[edges[:, 1]]
+    assert w[outlier & between_good].max() < 0.05 < w[~outlier & between_good].min()
+
+
+def test_jit_and_vmap_over_graphs_equal_single_calls():
+    graphs = [averaging.synthetic_graph(N, degree=DEGREE, noise_deg=3.0, seed=s) for s in (1, 2, 3)]
+    options = averaging.AveragingOptions(loss="cauchy", l1_iterations=3)
+    single = [averaging.average_rotations(g.edges, g.R_rel, N, options=options) for g in graphs]
+    edges = jnp.stack([jnp.asarray(g.edges) for g in graphs])
+    R_rel = jnp.stack([jnp.asarray(g.R_rel) for g in graphs])
+
+    def solve(edges, R_rel):
+        return averaging.average_rotations(edges, R_rel, N, options=options)
+
+    batched = jax.jit(jax.vmap(solve))(edges, R_rel)
+    jitted = jax.jit(solve)(edges[1], R_rel[1])
+    for k, sol in enumerate(single):
+        np.testing.assert_allclose(np.asarray(batched.R[k]), np.asarray(sol.R), atol=1e-9)
+        assert int(batched.iterations[k]) == int(sol.iterations)
+    np.testing.assert_allclose(np.asarray(jitted.R), np.asarray(single[1].R), atol=1e-9)
+
+
+def test_repeated_eager_calls_compile_nothing():
+    from jax import monitoring
+
+    compiles = []
+
+    def listener(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(event)
+
+    monitoring.register_event_duration_secs_listener(listener)
+    n = 23  # a size no other test uses: the first call compiles
+    try:
+        data = averaging.synthetic_graph(n, degree=DEGREE, noise_deg=3.0, seed=8)
+        options = averaging.AveragingOptions(loss="geman_mcclure")
+        jax.block_until_ready(
+            averaging.average_rotations(data.edges, data.R_rel, n, options=options)
+        )
+        before = len(compiles)
+        jax.block_until_ready(
+            averaging.average_rotations(data.edges, data.R_rel, n, options=options)
+        )
+        second = len(compiles) - before
+    finally:
+        monitoring.unregister_event_duration_listener(listener)
+    assert before > 0 and second == 0
+
+
+def test_disconnected_graph_solves_each_component_and_says_so():
+    a = averaging.synthetic_graph(12, degree=4, noise_deg=0.0, seed=9)
+    b = averaging.synthetic_graph(8, degree=4, noise_deg=0.0, seed=10)
+    edges = np.concatenate([a.edges, b.edges + 12])
+    R_rel = np.concatenate([a.R_rel, b.R_rel])
+    sol = averaging.average_rotations(edges, R_rel, 21)  # node 20 is isolated
+    assert sol.result == averaging.RESULTS.disconnected
+    assert _gauge_free_error(sol.R[:12], a.R_true).max() < 1e-9
+    assert _gauge_free_error(sol.R[12:20], b.R_true).max() < 1e-9
+    np.testing.assert_array_equal(
+        np.asarray(sol.R)[[0, 12, 20]], np.broadcast_to(np.eye(3), (3, 3, 3))
+    )
+    labels = np.asarray(averaging.component_labels(jnp.asarray(edges), 21))
+    np.testing.assert_array_equal(labels, [0] * 12 + [12] * 8 + [20])
+
+
+def test_nonfinite_measurements_are_left_out_and_reported():
+    data = averaging.synthetic_graph(N, degree=DEGREE, noise_deg=0.0, seed=11)
+    R_rel = data.R_rel.copy()
+    R_rel[N + 3, 0, 0] = np.nan  # not a chain edge: the graph stays connected
+    R_rel[N + 5, 1, 1] = np.inf
+    sol = averaging.average_rotations(data.edges, R_rel, N)
+    assert sol.result == averaging.RESULTS.nonfinite
+    assert np.all(np.isfinite(np.asarray(sol.R)))
+    assert _gauge_free_error(sol.R, data.R_true).max() < 1e-9
+    assert np.isfinite(float(sol.cost))
+
+
+def test_self_loops_and_duplicate_edges_are_harmless():
+    data = averaging.synthetic_graph(N, degree=DEGREE, noise_deg=0.0, seed=12)
+    edges = np.concatenate([data.edges, [[3, 3]], data.edges[:5]])
+    R_rel = np.concatenate([data.R_rel, random_rotations(1, seed=1), data.R_rel[:5]])
+    sol = averaging.average_rotations(edges, R_rel, N)
+    assert bool(sol.success)
+    assert _gauge_free_error(sol.R, data.R_true).max() < 1e-9
+
+
+RING = np.array([[0, 1], [1, 2], [2, 3], [3, 0]])
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(R_rel=np.zeros((4, 3))),
+         r"expected R_rel of shape \(\.\.\., 3, 3\), got shape \(4, 3\)"),
+        (dict(edges=RING[:3]), r"expected integer edges of shape \(4, 2\)"),
+        (dict(edges=RING.astype(float)),
+         r"expected integer edges of shape \(4, 2\), got float64"),
+        (dict(edges=np.where(RING == 3, 4, RING)),
+         r"edge indices must be in \[0, num_nodes\) = \[0, 4\), got indices from 0 to 4"),
+        (dict(edges=np.where(RING == 3, -1, RING)),
+         r"edge indices must be in \[0, num_nodes\) = \[0, 4\), got indices from -1 to 2"),
+        (dict(weights=np.ones(3)), r"expected weights of shape \(4,\), got shape \(3,\)"),
+        (dict(R_init=np.zeros((3, 3, 3))),
+         r"expected R_init of shape \(4, 3, 3\), got shape \(3, 3, 3\)"),
+    ],
+    ids=["R_rel", "edges shape", "edges dtype", "high", "negative", "weights", "R_init"],
+)  # fmt: skip
+def test_input_errors_name_function_and_argument(kwargs, message):
+    args = dict(edges=RING, R_rel=np.tile(np.eye(3), (4, 1, 1)))
+    args.update(kwargs)
+    edges, R_rel = args.pop("edges"), args.pop("R_rel")
+    with pytest.raises(ValueError, match="average_rotations: " + message):
+        averaging.average_rotations(edges, R_rel, 4, **args)
+
+
+def test_unknown_options_are_clear_errors():
+    with pytest.raises(ValueError, match="AveragingOptions: unknown loss 'tukey'"):
+        averaging.AveragingOptions(loss="tukey")
+    with pytest.raises(ValueError, match="AveragingOptions: unknown cost 'l2'"):
+        averaging.AveragingOptions(cost="l2")
+    with pytest.raises(ValueError, match="AveragingOptions: unknown linear_solver 'qr'"):
+        averaging.AveragingOptions(linear_solver="qr")
+
+
+def test_evaluate_aligns_with_robust_median():
+    R_gt = random_rotations(40, seed=21)
+    G = Rotation.from_rotvec([0.3, -1.0, 2.0]).as_matrix()
+    R_est = G.T @ R_gt  # the same rotations in another gauge
+    R_est[:5] = random_rotations(5, seed=22)  # five nodes badly wrong
+    res = averaging.evaluate(jnp.asarray(R_est), jnp.asarray(R_gt))
+    assert res.median_deg < 1e-9
+    np.testing.assert_allclose(res.alignment, G, atol=1e-9)
+    assert res.max_deg > 1.0
+
+
+def test_sphere2500_reaches_the_chordal_optimum():
+    gtsam = pytest.importorskip("gtsam")
+    graph = averaging.load_pose_graph(gtsam.findExampleDataFile("sphere2500.txt"))
+    truth = averaging.load_pose_graph(gtsam.findExampleDataFile("sphere2500_groundtruth.txt"))
+    R_gt = averaging.chain_rotations(truth.edges, truth.R_rel, truth.num_nodes)
+    options = averaging.AveragingOptions(cost="chordal")
+    sol = averaging.average_rotations(graph.edges, graph.R_rel, graph.num_nodes, options=options)
+    assert bool(sol.success)
+    # Shonan averaging (certifiably optimal) returns 8.8657471103 on this graph: the
+    # optimum is at or below it.
+    assert float(sol.chordal_cost) <= 8.8657471103
+    np.testing.assert_allclose(float(sol.chordal_cost), 8.8657157718, rtol=1e-8)
+    ev = averaging.evaluate(sol.R, R_gt)
+    assert ev.mean_deg < 1.77 and ev.median_deg < 1.58
+
+
+# ---------------------------------------------------------------------------
+# Loaders
+# ---------------------------------------------------------------------------
+
+G2O = """\
+# a tiny pose graph
+VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1
+VERTEX_SE3:QUAT 1 1 0 0 0.1 0.2 0.3 0.927362
+VERTEX_SE3:QUAT 5 2 0 0 -0.5 0.5 0.5 0.5
+
+EDGE_SE3:QUAT 0 1 1 0 0 0.1 0.2 0.3 0.927362 1 0 0 0 0 0 1 0 0 0 0 1 0 0 0 1 0 0 1 0 1
+EDGE_SE3:QUAT 1 5 1 0 0 0 0 0.7071068 0.7071068 1 0 0 0 0 0 1 0 0 0 0 1 0 0 0 1 0 0 1 0 1
+FIX 0
+"""
+
+
+def test_load_g2o(tmp_path):
+    path = tmp_path / "tiny.g2o"
+    path.write_text(G2O)
+    g = averaging.load_pose_graph(path)
+    assert g.num_nodes == 3
+    np.testing.assert_array_equal(g.node_ids, [0, 1, 5])
+    np.testing.assert_array_equal(g.edges, [[0, 1], [1, 2]])
+    expected = Rotation.from_quat([[0.1, 0.2, 0.3, 0.927362], [0, 0, 0.7071068, 0.7071068]])
+    np.testing.assert_allclose(g.R_rel, expected.as_matrix(), atol=1e-6)
+    np.testing.assert_allclose(g.t_rel, [[1, 0, 0], [1, 0, 0]])
+    np.testing.assert_allclose(
+        g.R_nodes[2], Rotation.from_quat([-0.5, 0.5, 0.5, 0.5]).as_matrix(), atol=1e-12
+    )
+
+
+def test_load_edge3_convention(tmp_path):
+    angles = np.random.default_rng(8).uniform(-3, 3, size=(4, 3))  # roll, pitch, yaw
+    lines = [
+        f"EDGE3 {k} {k + 1} 0.1 0.2 0.3 {r} {p} {y}" + " 1" * 21
+        for k, (r, p, y) in enumerate(angles)
+    ]
+    path = tmp_path / "edges.txt"
+    path.write_text("\n".join(lines) + "\n")
+    g = averaging.load_pose_graph(path)
+    # Rz(yaw) Ry(pitch) Rx(roll): scipy's intrinsic "ZYX" with (yaw, pitch, roll).
+    expected = Rotation.from_euler("ZYX", angles[:, ::-1]).as_matrix()
+    np.testing.assert_allclose(g.R_rel, expected, atol=1e-12)
+    assert g.R_nodes is None and g.num_nodes == 5
+
+
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        ("EDGE3 0 1 0.1 0.2 0.3 0.1 0.2\n", r":3: EDGE3 needs 8 fields, got 7"),
+        ("EDGE_SE3:QUAT 0 1 1 0 0 0 0 x 1\n",
+         r":3: EDGE_SE3:QUAT has a field that is not a number"),
+        ("EDGE_SE2 0 1 1 0 0\n", r":3: unknown tag 'EDGE_SE2'"),
+        ("EDGE3 0 1.5 0 0 0 0 0 0\n", r":3: EDGE3 has a field that is not a number"),
+        ("EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 0\n", r":3: EDGE_SE3:QUAT has a quaternion of norm 0"),
+        ("VERTEX_SE3:QUAT 2 0 0 0 0 0 0 1e-200\n",
+         r":3: VERTEX_SE3:QUAT has a quaternion of norm 1e-200"),
+        ("EDGE3 0 99999999999999999999 0 0 0 0 0 0\n",
+         r":3: EDGE3 has a node id outside \[0, 2\^62\)"),
+        ("EDGE3 0 1 0 0 0 nan 0 0\n", r":3: EDGE3 has a non-finite value"),
+    ],
+    ids=["short", "not a number", "tag", "id", "zero quat", "tiny quat", "huge id", "nan"],
+)  # fmt: skip
+def test_loader_errors_name_the_line(tmp_path, bad, message):
+    path = tmp_path / "bad.txt"
+    path.write_text("EDGE3 0 1 0 0 0 0 0 0\n# comment\n" + bad)
+    with pytest.raises(ValueError, match=message):
+        averaging.load_pose_graph(path)
+
+
+def test_loader_rejects_invalid_utf8_and_files_without_edges(tmp_path):
+    path = tmp_path / "binary.g2o"
+    path.write_bytes(b"EDGE3 0 1 0 0 0 0 0 0\n\xff\xfe\n")
+    with pytest.raises(ValueError, match=r"binary.g2o:2: not UTF-8 text"):
+        averaging.load_pose_graph(path)
+    path = tmp_path / "empty.g2o"
+    path.write_text("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\n")
+    with pytest.raises(ValueError, match="no edges"):
+        averaging.load_pose_graph(path)
+
+
+def test_chain_rotations_recovers_truth():
+    data = averaging.synthetic_graph(15, degree=4, noise_deg=0.0, seed=9)
+    R = averaging.chain_rotations(data.edges, data.R_rel, 15)
+    assert _gauge_free_error(R, data.R_true).max() < 1e-12
+
+
+def test_sphere2500_ground_truth_convention():
+    gtsam = pytest.importorskip("gtsam")
+    path = gtsam.findExampleDataFile("sphere2500_groundtruth.txt")
+    g = averaging.load_pose_graph(path)
+    assert g.num_nodes == 2500 and len(g.edges) == 4949
+    # Our reading of the angles agrees with gtsam's own parser.
+    theirs = np.stack([f.measured().rotation().matrix() for f in gtsam.parse3DFactors(path)])
+    np.testing.assert_allclose(g.R_rel, theirs, atol=1e-12)
+    # Chained from node 0 along a spanning tree, the ground truth satisfies every
+    # edge, loop closures included (the file has 6 significant digits).
+    R = averaging.chain_rotations(g.edges, g.R_rel, g.num_nodes)
+    angles = np.asarray(
+        averaging.edge_angles(jnp.asarray(R), jnp.asarray(g.edges), jnp.asarray(g.R_rel))
+    )
+    assert np.rad2deg(angles.max()) < 1e-3
+    # The other common reading (roll, pitch, yaw about x, y, z, extrinsic) breaks them.
+    raw = np.loadtxt(path, usecols=range(1, 9))
+    wrong = Rotation.from_euler("xyz", raw[:, 5:8][:, ::-1]).as_matrix()
+    R_w = averaging.chain_rotations(g.edges, wrong, g.num_nodes)
+    angles_w = averaging.edge_angles(jnp.asarray(R_w), jnp.asarray(g.edges), jnp.asarray(wrong))
+    assert np.rad2deg(np.asarray(angles_w).max()) > 1.0
+
+
+# ---------------------------------------------------------------------------
+# Sharding
+# ---------------------------------------------------------------------------
+
+SHARDED = textwrap.dedent(
+    """
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    from jax.sharding import Mesh
+    from so3jax import averaging
+    assert len(jax.devices()) == 4, jax.devices()
+    data = np.load({data!r})
+    mesh = Mesh(np.array(jax.devices()), ("edges",))
+    options = averaging.AveragingOptions(**{kw!r})
+    sol = averaging.average_rotations(data["edges"], data["R_rel"], {n}, options=options, mesh=mesh)
+    np.savez({out!r}, R=np.asarray(sol.R), cost=float(sol.cost), iterations=int(sol.iterations),
+             devices=len(sol.R.sharding.device_set), weights=np.asarray(sol.weights))
+    """
+)
+
+
+def test_sharded_solve_matches_single_device(tmp_path):
+    data = averaging.synthetic_graph(N, degree=DEGREE, noise_deg=3.0, outlier_fraction=0.1, seed=10)
+    assert len(data.edges) % 4 != 0  # the sharded solve pads the edge arrays
+    kw = dict(loss="cauchy", l1_iterations=0, max_iterations=3, tol=0.0, linear_solver="cg")
+    sol = averaging.average_rotations(
+        data.edges, data.R_rel, N, options=averaging.AveragingOptions(**kw)
+    )
+    np.savez(tmp_path / "graph.npz", edges=data.edges, R_rel=data.R_rel)
+    code = SHARDED.format(
+        data=str(tmp_path / "graph.npz"), out=str(tmp_path / "sharded.npz"), n=N, kw=kw
+    )
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (
+        env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
+    ).strip()
+    env["JAX_PLATFORMS"] = "cpu"
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    sharded = np.load(tmp_path / "sharded.npz")
+    assert int(sharded["iterations"]) == int(sol.iterations) == 3
+    assert sharded["weights"].shape == (len(data.edges),)
+    np.testing.assert_allclose(sharded["R"], np.asarray(sol.R), atol=1e-9)
+    assert abs(float(sharded["cost"]) - float(sol.cost)) <= 1e-12 * float(sol.cost)
