@@ -506,3 +506,58 @@ def test_load_bal_errors_name_the_file(tmp_path):
     path.write_text("2 x 1\n")
     with pytest.raises(ValueError, match=r"bad.txt: not a BAL file"):
         fitting.load_bal(path)
+
+
+# ---------------------------------------------------------------------------
+# The unrolled Cholesky solver
+# ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("k", [1, 6, 16, 20])
+def test_dense_cholesky_against_numpy(k, dtype):
+    import lineax as lx
+
+    from so3jax.fitting._cholesky import DenseCholesky
+
+    rng = np.random.default_rng(k)
+    A = rng.normal(size=(k + 3, k))
+    H = A.T @ A + 0.1 * np.eye(k)
+    b = rng.normal(size=k)
+    op = lx.MatrixLinearOperator(jnp.asarray(H, dtype), lx.positive_semidefinite_tag)
+    solve = jax.jit(lambda op, b: lx.linear_solve(op, b, DenseCholesky()).value)
+    x = solve(op, jnp.asarray(b, dtype))
+    assert x.dtype == dtype
+    rtol = 1e-10 if dtype == np.float64 else 1e-3
+    np.testing.assert_allclose(np.asarray(x, np.float64), np.linalg.solve(H, b), rtol=rtol)
+
+
+def test_dense_cholesky_indefinite_gives_nan_not_a_wrong_answer():
+    import lineax as lx
+
+    from so3jax.fitting._cholesky import DenseCholesky
+
+    H = jnp.diag(jnp.array([1.0, -1.0, 2.0]))
+    op = lx.MatrixLinearOperator(H, lx.positive_semidefinite_tag)
+    x = lx.linear_solve(op, jnp.ones(3), DenseCholesky(), throw=False).value
+    assert np.isnan(np.asarray(x)).any()
+
+
+def test_large_batch_finishes():
+    """A vmapped solve of 6000 problems: XLA's CPU runtime (jaxlib 0.10) deadlocked on
+    batched LAPACK calls inside the solver loop at this size; the unrolled Cholesky
+    keeps LAPACK out of the loop."""
+    import subprocess
+    import sys
+
+    code = (
+        "import jax, numpy as np\n"
+        "from so3jax import fitting\n"
+        "d = fitting.synthetic_pnp_problems(np.random.default_rng(0), 6000, 12)\n"
+        "fit = fitting.fit_camera_pose(d.X.astype(np.float32), d.uv.astype(np.float32),\n"
+        "    fitting.pinhole, d.intrinsics.astype(np.float32), d.R.astype(np.float32),\n"
+        "    d.t.astype(np.float32))\n"
+        "print(float(np.mean(fit.success)))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert float(out.stdout.strip()) == 1.0

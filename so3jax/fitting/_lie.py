@@ -65,6 +65,7 @@ from jaxtyping import Bool, Int, PyTree, Scalar
 import so3jax as so3
 
 from .._solvers.robust import RobustLoss
+from ._cholesky import DenseCholesky
 
 NormalEquations = Callable[[Any, Any, RobustLoss], tuple[Array, Array, Array]]
 
@@ -181,49 +182,59 @@ def _function_info(half_cost, grad, hess) -> Any:
 
 class _TrustRegionState(eqx.Module):
     step_size: Scalar
+    growth: Scalar
 
 
 class _TrustRegion(optx.ClassicalTrustRegion):
-    """optimistix's classical trust region (same constants) for tangent-space steps.
+    """A trust region for tangent-space steps with Nielsen's damping update.
 
-    Three changes: the step size (1 / damping) is kept in y's dtype (the stock search
-    makes it float64 under x64, which breaks float32 solves); the first one is
-    1 / (tau max diag H) at the start point, so the damping is in the cost's units;
-    and a step whose predicted reduction is within rounding of the cost is accepted
-    (and treated as good), since the cost comparison cannot judge it.
+    The step size is 1 / damping, as in optimistix. With the gain ratio rho = actual /
+    predicted reduction (optimistix's quadratic model, ``predict_reduction``), a step
+    is accepted if rho > 0 and the damping then shrinks smoothly,
+    lambda <- lambda max(1/10, 1 - (2 rho - 1)^3); a rejection multiplies it by
+    nu = 2, 4, 8, ... (Madsen, Nielsen and Tingleff 2004, Eq. 2.21, with Marquardt's
+    1/10 as the largest reduction instead of 1/3): fewer steps than the classical update,
+    which only relaxes the damping when rho > 0.99. The step size
+    stays in y's dtype (the stock search makes it float64 under x64, which breaks float32
+    solves); the first damping is tau max diag H; and a step whose predicted reduction is
+    within rounding of the cost is accepted, since the cost comparison cannot judge it.
     """
 
     tau: float = 1e-3
 
     def init(self, y, f_info_struct) -> _TrustRegionState:
-        return _TrustRegionState(jnp.ones((), y.dtype))
+        one = jnp.ones((), y.dtype)
+        return _TrustRegionState(one, 2 * one)
 
     def step(self, first_step, y, y_eval, f_info: Any, f_eval_info: Any, state):
         dtype = y.dtype
         predicted = self.predict_reduction(y_eval - y, f_info)
         cost, cost_eval = f_info.as_min(), f_eval_info.as_min()
         change = cost_eval - cost
-        rounding = 16 * jnp.finfo(dtype).eps * jnp.abs(cost) + jnp.finfo(dtype).tiny
+        # The rounding error of a cost difference: each cost is a sum of many squares.
+        rounding = 1024 * jnp.finfo(dtype).eps * jnp.abs(cost) + jnp.finfo(dtype).tiny
         in_rounding = (jnp.abs(predicted) <= rounding) & jnp.isfinite(cost_eval)
-        accept = (change <= self.low_cutoff * predicted) | in_rounding | first_step
-        good = ((change < self.high_cutoff * predicted) & (predicted < 0)) | in_rounding
-        good = good & ~first_step
-        factor = jnp.where(good, self.high_constant, 1.0)
-        factor = jnp.where(accept, factor, self.low_constant)
-        step_size = (factor * state.step_size).astype(dtype)
+        descends = predicted < 0
+        rho = jnp.where(descends, change / jnp.where(descends, predicted, -1), 0)
+        accept = ((rho > 0) & jnp.isfinite(cost_eval)) | in_rounding | first_step
+        relax = jnp.maximum(0.1, 1 - (2 * jnp.where(in_rounding, 1, rho) - 1) ** 3)
+        step_size = jnp.where(accept, state.step_size / relax, state.step_size / state.growth)
+        growth = jnp.where(accept, 2.0, 2 * state.growth)
         damping = self.tau * jnp.max(jnp.diagonal(f_eval_info.hessian.as_matrix()))
         usable = jnp.isfinite(damping) & (damping > 0)
-        initial = jnp.where(usable, 1 / jnp.where(usable, damping, 1), 1).astype(dtype)
-        step_size = jnp.where(first_step, initial, step_size)
-        return step_size, accept, optx.RESULTS.successful, _TrustRegionState(step_size)
+        initial = jnp.where(usable, 1 / jnp.where(usable, damping, 1), 1)
+        step_size = jnp.where(first_step, initial, step_size).astype(dtype)
+        growth = jnp.where(first_step, 2.0, growth).astype(dtype)
+        return step_size, accept, optx.RESULTS.successful, _TrustRegionState(step_size, growth)
 
 
 class _LieState(eqx.Module):
     first_step: Bool[Array, ""]
     y_eval: Any
-    step: Array
+    step: Array  # from y to y_eval, in the scaled coordinates of y
     search_state: Any
-    f_info: Any  # optx.FunctionInfo.EvalGradHessian at y
+    scale: Array  # Jacobi scaling of the tangent at y
+    f_info: Any  # optx.FunctionInfo.EvalGradHessian at y, in scaled coordinates
     aux: Any
     descent_state: Any
     newton: Array
@@ -278,6 +289,7 @@ class AbstractLieGaussNewton(optx.AbstractLeastSquaresSolver):
             y_eval=y,
             step=zero,
             search_state=self.search.init(zero, f_info_struct),
+            scale=jnp.ones_like(zero),
             f_info=f_info,
             aux=jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), aux_struct),
             descent_state=self.descent.init(zero, f_info_struct),
@@ -290,6 +302,18 @@ class AbstractLieGaussNewton(optx.AbstractLeastSquaresSolver):
     def step(self, fn, y, args, options, state, tags):
         zero = jnp.zeros_like(state.step)
         f_eval_info, aux_eval = self._linearise(fn, state.y_eval, args, options)
+        # Jacobi scaling of the tangent, S = diag(H)^(-1/2): the damping lambda I of the
+        # scaled system is Marquardt's lambda diag(H), independent of the units of the
+        # unknowns (radians, metres, pixels), and the unpivoted Cholesky sees a
+        # well-scaled matrix.
+        diagonal = jnp.diagonal(f_eval_info.hessian.as_matrix())
+        usable = jnp.isfinite(diagonal) & (diagonal > 0)
+        scale_eval = jnp.where(usable, 1 / jnp.sqrt(jnp.where(usable, diagonal, 1)), 1)
+        f_eval_info = _function_info(
+            f_eval_info.f,
+            f_eval_info.grad * scale_eval,
+            f_eval_info.hessian.as_matrix() * scale_eval[:, None] * scale_eval[None, :],
+        )
         step_size, accept, search_result, search_state = self.search.step(
             state.first_step, zero, state.step, state.f_info, f_eval_info, state.search_state
         )
@@ -298,24 +322,26 @@ class AbstractLieGaussNewton(optx.AbstractLeastSquaresSolver):
             descent_state = self.descent.query(zero, f_eval_info, descent_state)
             # The stopping test: the Gauss-Newton step at the new point, not taken.
             newton = lx.linear_solve(
-                f_eval_info.hessian, f_eval_info.grad, lx.Cholesky(), throw=False
+                f_eval_info.hessian, f_eval_info.grad, DenseCholesky(), throw=False
             ).value
-            scale = self.atol + self.rtol * _tangent_scale(state.y_eval, self.rotations)
+            newton = newton * scale_eval
+            tolerance = self.atol + self.rtol * _tangent_scale(state.y_eval, self.rotations)
             finite_cost = jnp.isfinite(f_eval_info.f)
             solvable = jnp.all(jnp.isfinite(newton))
-            converged = self.norm(newton / scale) < 1
+            converged = self.norm(newton / tolerance) < 1
             result = optx.RESULTS.where(
                 finite_cost,
                 optx.RESULTS.where(solvable, optx.RESULTS.successful, optx.RESULTS.singular),
                 optx.RESULTS.nonfinite,
             )
-            return state.y_eval, f_eval_info, aux_eval, descent_state, newton, converged, result
+            kept = (state.y_eval, scale_eval, f_eval_info, aux_eval, descent_state, newton)
+            return kept + (converged, result)
 
         def rejected(descent_state):
-            unchanged = (y, state.f_info, state.aux, descent_state, state.newton)
-            return unchanged + (jnp.array(False), optx.RESULTS.successful)
+            kept = (y, state.scale, state.f_info, state.aux, descent_state, state.newton)
+            return kept + (jnp.array(False), optx.RESULTS.successful)
 
-        y, f_info, aux, descent_state, newton, converged, result = jax.lax.cond(
+        y, scale, f_info, aux, descent_state, newton, converged, result = jax.lax.cond(
             accept, accepted, rejected, state.descent_state
         )
         delta, descent_result = self.descent.step(step_size, descent_state)
@@ -328,9 +354,10 @@ class AbstractLieGaussNewton(optx.AbstractLeastSquaresSolver):
         )
         new_state = _LieState(
             first_step=jnp.array(False),
-            y_eval=retract(y, delta, self.rotations),
+            y_eval=retract(y, delta * scale, self.rotations),
             step=delta,
             search_state=search_state,
+            scale=scale,
             f_info=f_info,
             aux=aux,
             descent_state=descent_state,
@@ -380,7 +407,7 @@ class LieGaussNewton(AbstractLieGaussNewton):
         rotations: Any = None,
     ):
         self.rtol, self.atol, self.norm = rtol, atol, norm
-        self.descent = optx.NewtonDescent(linear_solver=lx.Cholesky())
+        self.descent = optx.NewtonDescent(linear_solver=DenseCholesky())
         self.search = optx.LearningRate(1.0)
         self.loss, self.normal_equations, self.rotations = loss, normal_equations, rotations
 
@@ -427,6 +454,6 @@ class LieLevenbergMarquardt(AbstractLieGaussNewton):
         tau: float = 1e-3,
     ):
         self.rtol, self.atol, self.norm = rtol, atol, norm
-        self.descent = optx.DampedNewtonDescent(linear_solver=lx.Cholesky())
+        self.descent = optx.DampedNewtonDescent(linear_solver=DenseCholesky())
         self.search = _TrustRegion(tau=tau)
         self.loss, self.normal_equations, self.rotations = loss, normal_equations, rotations

@@ -268,16 +268,18 @@ class Reprojection(eqx.Module):
         return (self.project(X @ R.T + t[None, :], camera) - uv) * sqrt_w[:, None]
 
     def jacobian(self, y: tuple[Array, Array], args: tuple) -> tuple[Array, Array]:
-        """Residuals and Jacobian (n, 2, 6): d project / dP [apply_jacobian(R, X_i), I]."""
+        """Residuals and Jacobian (n, 2, 6): d project / dP [apply_jacobian(R, X_i), I].
+
+        With u_i = R X_i, apply_jacobian(R, X_i) = -[u_i]x, so a row d of d project / dP
+        gives the row [u_i x d, d]: formed elementwise, without 3x3 products."""
         (R, t), (X, uv, camera) = y, args[:3]
         sqrt_w = _sqrt_weights(args[:2] + args[3:], X.shape[0], X.dtype)
-        P = X @ R.T + t[None, :]
+        u = X @ R.T
+        P = u + t[None, :]
         residual = (self.project(P, camera) - uv) * sqrt_w[:, None]
-        rotation = so3.apply_jacobian(R, X)
-        pose = jnp.concatenate(
-            [rotation, jnp.broadcast_to(jnp.eye(3, dtype=X.dtype), rotation.shape)], axis=-1
-        )
-        jac = camera_derivative(self.project, P, camera) @ pose
+        D = camera_derivative(self.project, P, camera)  # (n, 2, 3)
+        u_rows = jnp.broadcast_to(u[:, None, :], D.shape)
+        jac = jnp.concatenate([jnp.cross(u_rows, D), D], axis=-1)
         return residual, jac * sqrt_w[:, None, None]
 
     def normal_equations(
