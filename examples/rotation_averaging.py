@@ -55,17 +55,20 @@ def sphere2500(ax) -> None:
     truth = averaging.load_pose_graph(gtsam.findExampleDataFile("sphere2500_groundtruth.txt"))
     R_gt = averaging.chain_rotations(truth.edges, truth.R_rel, truth.num_nodes)
     print(f"sphere2500: {graph.num_nodes} poses, {len(graph.edges)} edges")
-    options = averaging.AveragingOptions(cost="chordal")
+    options = averaging.AveragingOptions(cost="chordal", loss=None)
     args = (graph.edges, graph.R_rel, graph.num_nodes)
     _, first = timed(averaging.average_rotations, *args, options=options)
     sol, seconds = timed(averaging.average_rotations, *args, options=options)
     start = time.perf_counter()
     R_gtsam = gtsam_chordal(gtsam, path)
     t_gtsam = time.perf_counter() - start
+    robust, robust_s = timed(averaging.average_rotations, *args)
     rows = [
         ("so3jax chordal initialisation", averaging.evaluate(sol.R_init, R_gt), ""),
-        ("so3jax refined (chordal cost)", averaging.evaluate(sol.R, R_gt),
+        ("so3jax least squares (chordal)", averaging.evaluate(sol.R, R_gt),
          f"cost {float(sol.chordal_cost):.4f}, {seconds:.2f} s (compile {first - seconds:.1f} s)"),
+        ("so3jax default (robust)", averaging.evaluate(robust.R, R_gt),
+         f"{int(np.sum(robust.outliers))} edges flagged, {robust_s:.2f} s with compile"),
         ("gtsam InitializePose3", averaging.evaluate(R_gtsam, R_gt), f"{t_gtsam:.2f} s"),
     ]  # fmt: skip
     print("  errors to ground truth after L1-median alignment, deg (mean / median)")
@@ -81,27 +84,30 @@ def sphere2500(ax) -> None:
 
 
 def outliers(ax, n: int) -> None:
-    data = averaging.synthetic_graph(n, degree=10, noise_deg=5.0, outlier_fraction=0.2, seed=1)
-    print(f"synthetic: {n} nodes, mean degree 10, 5 deg noise, 20% outlier edges")
+    data = averaging.random_geometric_graph(
+        n, degree=10, noise_deg=5.0, outlier_fraction=0.2, seed=1
+    )
+    n = data.R_true.shape[0]
+    print(f"random geometric graph: {n} nodes, mean degree 10, 5 deg noise, 20% outlier edges")
     for label, options in [
-        ("least squares", averaging.AveragingOptions()),
-        ("L1, then Geman-McClure", averaging.AveragingOptions(loss="geman_mcclure")),
+        ("least squares", averaging.AveragingOptions(loss=None)),
+        ("default (robust)", averaging.AveragingOptions()),
     ]:
         sol, seconds = timed(averaging.average_rotations, data.edges, data.R_rel, n,
                              options=options)  # fmt: skip
         ev = averaging.evaluate(sol.R, data.R_true)
-        flagged = np.asarray(sol.weights) < 0.1
+        flagged = np.asarray(sol.outliers)
         recall = (flagged & data.outlier).sum() / data.outlier.sum()
         print(
             f"  {label:24s} {ev.mean_deg:7.3f} / {ev.median_deg:6.3f} deg, "
             f"{int(sol.iterations)} iterations, {seconds:.2f} s with compile; "
-            f"edges with weight < 0.1: {flagged.sum()} ({recall:.0%} of the outliers)"
+            f"flagged {flagged.sum()} edges ({recall:.0%} of the outliers)"
         )
         history = np.asarray(sol.history)
         ax.semilogy(history[np.isfinite(history)], "o-", ms=3, label=label)
     ax.set_xlabel("iteration (0: chordal initialisation)")
-    ax.set_ylabel("objective of its own loss")
-    ax.set_title("synthetic graph, 20% outliers")
+    ax.set_ylabel("objective of the current stage")
+    ax.set_title("random geometric graph, 20% outliers")
     ax.legend()
 
 

@@ -127,7 +127,7 @@ def _cost_gradient(R, edges, R_rel, cost):
 def test_refinement_is_a_stationary_point(cost, linear_solver):
     data = averaging.synthetic_graph(N, degree=DEGREE, noise_deg=3.0, seed=5)
     edges, R_rel = jnp.asarray(data.edges), jnp.asarray(data.R_rel)
-    options = averaging.AveragingOptions(cost=cost, linear_solver=linear_solver)
+    options = averaging.AveragingOptions(cost=cost, loss=None, linear_solver=linear_solver)
     sol = averaging.average_rotations(edges, R_rel, N, options=options)
     assert bool(sol.success)
     g_init = np.linalg.norm(_cost_gradient(sol.R_init, edges, R_rel, cost)[1:])
@@ -138,12 +138,15 @@ def test_refinement_is_a_stationary_point(cost, linear_solver):
     assert np.rad2deg(np.median(_gauge_free_error(sol.R, data.R_true))) < 4.0
 
 
-def test_direct_and_iterative_solves_agree():
+@pytest.mark.parametrize("refit", [True, False])
+def test_direct_and_iterative_solves_agree(refit):
     data = averaging.synthetic_graph(N, degree=DEGREE, noise_deg=3.0, outlier_fraction=0.1, seed=6)
     sols = [
         averaging.average_rotations(
             data.edges, data.R_rel, N,
-            options=averaging.AveragingOptions(loss="cauchy", linear_solver=method),
+            options=averaging.AveragingOptions(
+                linear_solver=method, refit=refit, tol=1e-12, cg_rtol=1e-12
+            ),
         )
         for method in ("direct", "cg")
     ]  # fmt: skip
@@ -160,37 +163,71 @@ def test_float32_solve_keeps_dtype():
     assert np.rad2deg(np.median(_gauge_free_error(sol.R, data.R_true))) < 3.0
 
 
-def test_robust_mode_rejects_30_percent_outliers():
-    data = averaging.synthetic_graph(N, degree=DEGREE, noise_deg=2.0, outlier_fraction=0.3, seed=7)
-    assert abs(data.outlier.mean() - 0.3) < 0.01
-    least_squares = averaging.average_rotations(data.edges, data.R_rel, N)
-    options = averaging.AveragingOptions(loss="geman_mcclure")
-    robust = averaging.average_rotations(data.edges, data.R_rel, N, options=options)
-    err_ls = np.rad2deg(_gauge_free_error(least_squares.R, data.R_true))
-    err_rob = np.rad2deg(_gauge_free_error(robust.R, data.R_true))
-    # Nodes whose edges are mostly outliers cannot be recovered by any method; judge
-    # the nodes with a majority of inlier edges.
-    edges, outlier = data.edges, data.outlier
-    incident = (edges[:, 0, None] == np.arange(N)) | (edges[:, 1, None] == np.arange(N))
-    good = (incident & ~outlier[:, None]).sum(0) > (incident & outlier[:, None]).sum(0)
-    assert good.sum() >= 0.8 * N
-    # The oracle: least squares on the inlier edges alone.
-    oracle = averaging.average_rotations(
-        data.edges, data.R_rel, N, weights=(~outlier).astype(float)
+@pytest.mark.parametrize("fraction", [0.0, 0.1, 0.3])
+def test_default_call_is_robust(fraction):
+    """The default call on a well-connected graph with Haar outliers: as accurate as least
+    squares on the inlier edges alone (the oracle), and the outliers flagged."""
+    n = 60
+    data = averaging.synthetic_graph(
+        n, degree=16, noise_deg=2.0, outlier_fraction=fraction, seed=int(10 * fraction) + 1
     )
+    assert abs(data.outlier.mean() - fraction) < 0.01
+    sol = averaging.average_rotations(data.edges, data.R_rel, n)
+    assert bool(sol.success)
+    oracle = averaging.average_rotations(
+        data.edges, data.R_rel, n, weights=(~data.outlier).astype(float),
+        options=averaging.AveragingOptions(loss=None),
+    )  # fmt: skip
+    err = np.rad2deg(_gauge_free_error(sol.R, data.R_true))
     err_oracle = np.rad2deg(_gauge_free_error(oracle.R, data.R_true))
-    assert np.median(err_rob[good]) < 1.1 * np.median(err_oracle[good]), (err_rob, err_oracle)
-    assert err_rob[good].max() < 5.0, err_rob
-    assert np.median(err_ls[good]) > 10.0, err_ls
-    # The final weights single out the outliers among the edges between good nodes.
-    w = np.asarray(robust.weights)
-    between_good = good[edges[:, 0]] & good[edges[:, 1]]
-    assert w[outlier & between_good].max() < 0.05 < w[~outlier & between_good].min()
+    assert np.median(err) < 1.05 * np.median(err_oracle) + 1e-9, (err, err_oracle)
+    assert err.max() < 1.5 * err_oracle.max() + 1e-9
+    flagged = np.asarray(sol.outliers)
+    if fraction:
+        precision = data.outlier[flagged].mean()
+        recall = flagged[data.outlier].mean()
+        assert precision > 0.9 and recall > 0.9, (precision, recall)
+        least_squares = averaging.average_rotations(
+            data.edges, data.R_rel, n, options=averaging.AveragingOptions(loss=None)
+        )
+        err_ls = np.rad2deg(_gauge_free_error(least_squares.R, data.R_true))
+        assert np.mean(err_ls) > 1.5 * np.mean(err), (err_ls, err)
+    else:
+        assert not flagged.any()
+    # The answer is the least-squares solution on the edges it keeps.
+    kept = (~flagged).astype(float)
+    i, j = jnp.asarray(data.edges[:, 0]), jnp.asarray(data.edges[:, 1])
+
+    def cost(d):
+        Rd = sol.R @ so3.exp(d)
+        r = so3.log(jnp.swapaxes(Rd[i] @ data.R_rel, -1, -2) @ Rd[j])
+        return jnp.sum(kept * jnp.sum(r * r, axis=-1))
+
+    grad = jax.grad(cost)(jnp.zeros((n, 3)))
+    assert np.linalg.norm(grad[1:]) < 1e-7
+
+
+def test_least_squares_is_far_off_with_outliers_on_a_local_graph():
+    """A random geometric graph (local, many hops across) with 20% outliers: the robust
+    default gets near the oracle where least squares does not."""
+    data = averaging.random_geometric_graph(
+        300, degree=10, noise_deg=5.0, outlier_fraction=0.2, seed=3
+    )
+    n = data.R_true.shape[0]
+    sol = averaging.average_rotations(data.edges, data.R_rel, n)
+    ls = averaging.average_rotations(data.edges, data.R_rel, n,
+                                     options=averaging.AveragingOptions(loss=None))  # fmt: skip
+    oracle = averaging.average_rotations(
+        data.edges, data.R_rel, n, weights=(~data.outlier).astype(float),
+        options=averaging.AveragingOptions(loss=None),
+    )  # fmt: skip
+    mean = [averaging.evaluate(s.R, data.R_true).mean_deg for s in (sol, ls, oracle)]
+    assert mean[0] < 1.2 * mean[2] and mean[1] > 2 * mean[2], mean
 
 
 def test_jit_and_vmap_over_graphs_equal_single_calls():
     graphs = [averaging.synthetic_graph(N, degree=DEGREE, noise_deg=3.0, seed=s) for s in (1, 2, 3)]
-    options = averaging.AveragingOptions(loss="cauchy", l1_iterations=3)
+    options = averaging.AveragingOptions()
     single = [averaging.average_rotations(g.edges, g.R_rel, N, options=options) for g in graphs]
     edges = jnp.stack([jnp.asarray(g.edges) for g in graphs])
     R_rel = jnp.stack([jnp.asarray(g.R_rel) for g in graphs])
@@ -219,7 +256,7 @@ def test_repeated_eager_calls_compile_nothing():
     n = 23  # a size no other test uses: the first call compiles
     try:
         data = averaging.synthetic_graph(n, degree=DEGREE, noise_deg=3.0, seed=8)
-        options = averaging.AveragingOptions(loss="geman_mcclure")
+        options = averaging.AveragingOptions()
         jax.block_until_ready(
             averaging.average_rotations(data.edges, data.R_rel, n, options=options)
         )
@@ -324,7 +361,7 @@ def test_sphere2500_reaches_the_chordal_optimum():
     graph = averaging.load_pose_graph(gtsam.findExampleDataFile("sphere2500.txt"))
     truth = averaging.load_pose_graph(gtsam.findExampleDataFile("sphere2500_groundtruth.txt"))
     R_gt = averaging.chain_rotations(truth.edges, truth.R_rel, truth.num_nodes)
-    options = averaging.AveragingOptions(cost="chordal")
+    options = averaging.AveragingOptions(cost="chordal", loss=None)
     sol = averaging.average_rotations(graph.edges, graph.R_rel, graph.num_nodes, options=options)
     assert bool(sol.success)
     # Shonan averaging (certifiably optimal) returns 8.8657471103 on this graph: the
@@ -333,6 +370,11 @@ def test_sphere2500_reaches_the_chordal_optimum():
     np.testing.assert_allclose(float(sol.chordal_cost), 8.8657157718, rtol=1e-8)
     ev = averaging.evaluate(sol.R, R_gt)
     assert ev.mean_deg < 1.77 and ev.median_deg < 1.58
+    # The robust default on this outlier-free graph: least squares within noise.
+    robust = averaging.average_rotations(graph.edges, graph.R_rel, graph.num_nodes)
+    assert bool(robust.success)
+    ev = averaging.evaluate(robust.R, R_gt)
+    assert ev.mean_deg < 1.77 and ev.median_deg < 1.58, ev
 
 
 # ---------------------------------------------------------------------------
@@ -491,4 +533,145 @@ def test_sharded_solve_matches_single_device(tmp_path):
     assert int(sharded["iterations"]) == int(sol.iterations) == 3
     assert sharded["weights"].shape == (len(data.edges),)
     np.testing.assert_allclose(sharded["R"], np.asarray(sol.R), atol=1e-9)
-    assert abs(float(sharded["cost"]) - float(sol.cost)) <= 1e-12 * float(sol.cost)
+    # The cost is at the estimated loss scale, whose sums run in another order.
+    assert abs(float(sharded["cost"]) - float(sol.cost)) <= 1e-8 * float(sol.cost)
+
+
+# ---------------------------------------------------------------------------
+# Cycle consistency, multigrid, generators
+# ---------------------------------------------------------------------------
+
+
+def test_sampled_triangles_are_triangles_and_cover_the_brute_force_ones():
+    from so3jax.averaging._cycles import cycle_angles, sampled_triangles
+
+    g = averaging.random_geometric_graph(150, degree=8, noise_deg=0.0, seed=4)
+    n, edges = g.R_true.shape[0], g.edges
+    tri = sampled_triangles(jnp.asarray(edges), n, samples=64)  # all neighbours
+    near, far, valid = (np.asarray(a) for a in (tri.near, tri.far, tri.valid))
+    found = set()
+    for k, s in zip(*np.nonzero(valid), strict=True):
+        nodes = set(edges[k]) | set(edges[near[k, s]]) | set(edges[far[k, s]])
+        assert len(nodes) == 3  # three edges on three nodes
+        found.add((k, frozenset(nodes)))
+    # Brute force: every triangle through every edge.
+    adjacency = [set() for _ in range(n)]
+    for a, b in edges:
+        adjacency[a].add(b)
+        adjacency[b].add(a)
+    expected = {
+        (k, frozenset((a, b, c)))
+        for k, (a, b) in enumerate(edges)
+        for c in adjacency[a] & adjacency[b]
+    }
+    assert found == expected
+    # Noise-free measurements close every cycle.
+    d = np.asarray(cycle_angles(jnp.asarray(g.R_rel), tri))
+    assert d[valid].max() < 1e-6
+
+
+def test_cycle_scores_separate_outliers():
+    from so3jax.averaging._cycles import cemp_scores, sampled_triangles
+
+    g = averaging.random_geometric_graph(
+        1000, degree=10, noise_deg=5.0, outlier_fraction=0.2, seed=5
+    )
+    n = g.R_true.shape[0]
+    score, has = cemp_scores(jnp.asarray(g.R_rel), sampled_triangles(jnp.asarray(g.edges), n, 8))
+    score, has = np.asarray(score), np.asarray(has)
+    inl, out = score[has & ~g.outlier], score[has & g.outlier]
+    # Rank statistic: the share of (outlier, inlier) pairs the scores order right.
+    ranks = np.concatenate([out, inl]).argsort().argsort()
+    auc = (ranks[: len(out)].sum() - len(out) * (len(out) - 1) / 2) / (len(out) * len(inl))
+    assert auc > 0.93, auc
+    assert has.mean() > 0.95
+
+
+def test_multigrid_preconditioned_cg_matches_the_direct_solve():
+    from so3jax.averaging._linear import solve_laplacian
+    from so3jax.averaging._multigrid import build_hierarchy, v_cycle
+
+    g = averaging.random_geometric_graph(2000, degree=10, noise_deg=0.0, seed=6)
+    n, edges = g.R_true.shape[0], jnp.asarray(g.edges)
+    hierarchy = build_hierarchy(g.edges, n)
+    assert len(hierarchy) >= 1 and hierarchy[-1].coarse_nodes <= 200
+    for level, size in zip(hierarchy, [n] + [lv.coarse_nodes for lv in hierarchy], strict=False):
+        aggregate = np.asarray(level.aggregate)
+        assert aggregate.shape == (size,) and set(aggregate) == set(range(level.coarse_nodes))
+    rng = np.random.default_rng(0)
+    w = jnp.asarray(10.0 ** rng.uniform(-4, 0, len(g.edges)))  # weights spanning 4 decades
+    ground = jnp.zeros(n).at[0].set(1.0)
+    b = jnp.asarray(rng.normal(size=(n, 3)))
+    b = b - jnp.mean(b, axis=0, keepdims=True)  # consistent: b sums to zero
+    direct, _, _ = solve_laplacian(edges, w, ground, b, "direct", 0.0, 0)
+    x, ok, steps = solve_laplacian(edges, w, ground, b, "cg", 1e-12, 500, hierarchy)
+    plain, ok_plain, steps_plain = solve_laplacian(edges, w, ground, b, "cg", 1e-12, 5000)
+    assert bool(ok) and int(steps) < int(steps_plain) / 3
+    np.testing.assert_allclose(
+        np.asarray(x), np.asarray(direct), atol=1e-8 * float(jnp.abs(direct).max())
+    )
+    # The V-cycle is symmetric positive definite (as CG needs).
+    M = v_cycle(edges, w, ground, hierarchy)
+    u, v = (jnp.asarray(rng.normal(size=(n, 1))) for _ in range(2))
+    np.testing.assert_allclose(float(jnp.sum(u * M(v))), float(jnp.sum(v * M(u))), rtol=1e-10)
+    assert float(jnp.sum(u * M(u))) > 0
+
+
+def test_conjugate_gradients_take_long_steps_in_float32():
+    """Step lengths far beyond 1 / (n eps) (an SPD preconditioner scaled down 1e4 times) are
+    no breakdown: the float32 CG reaches the float64 direct solution."""
+    from so3jax.averaging._linear import (
+        conjugate_gradients,
+        laplacian_apply,
+        laplacian_dense,
+        solve_laplacian,
+    )
+
+    g = averaging.random_geometric_graph(3000, degree=10, noise_deg=0.0, seed=9)
+    n = g.R_true.shape[0]
+    rng = np.random.default_rng(1)
+    w = 10.0 ** rng.uniform(-2, 0, len(g.edges))
+    ground = np.zeros(n)
+    ground[0] = 1.0
+    b = rng.normal(size=(n, 3))
+    b -= b.mean(axis=0)
+    direct, _, _ = solve_laplacian(*map(jnp.asarray, (g.edges, w, ground, b)), "direct", 0.0, 0)
+    edges, w32, ground32, b32 = (jnp.asarray(x, np.float32) for x in (g.edges, w, ground, b))
+    edges = edges.astype(jnp.int32)
+    degree = np.asarray(laplacian_dense(edges, w32, ground32, n)).diagonal()
+    inv = jnp.asarray(1e-4 / degree, jnp.float32)
+    x, ok, steps = conjugate_gradients(
+        lambda x: laplacian_apply(edges, w32, ground32, x), lambda r: r * inv[:, None],
+        b32, 1e-5, 5000,
+    )  # fmt: skip
+    assert x.dtype == jnp.float32 and bool(ok), int(steps)
+    scale = float(jnp.abs(direct).max())
+    np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(direct), atol=1e-3 * scale)
+
+
+def test_float32_default_call_on_a_local_graph_with_outliers():
+    """float32 throughout (multigrid CG, cycle weights, refit) on a 500-node random
+    geometric graph with 20% outliers: converged, and as accurate as in float64."""
+    data = averaging.random_geometric_graph(500, degree=10, outlier_fraction=0.2, seed=2)
+    n = data.R_true.shape[0]
+    sols = [averaging.average_rotations(data.edges, data.R_rel.astype(t), n)
+            for t in (np.float32, np.float64)]  # fmt: skip
+    assert [bool(s.success) for s in sols] == [True, True]
+    errs = [averaging.evaluate(s.R, data.R_true).mean_deg for s in sols]
+    assert sols[0].R.dtype == np.float32 and abs(errs[0] - errs[1]) < 0.05 * errs[1], errs
+
+
+def test_generators():
+    g = averaging.random_geometric_graph(2000, degree=10, noise_deg=0.0, seed=7)
+    n = g.R_true.shape[0]
+    assert n > 1900 and 9 < 2 * len(g.edges) / n < 11
+    assert len(np.unique(np.asarray(averaging.component_labels(jnp.asarray(g.edges), n)))) == 1
+    v = averaging.synthetic_view_graph(900, degree=12, outlier_fraction=0.2, flip_share=1.0, seed=8)
+    assert len(np.unique(np.asarray(averaging.component_labels(jnp.asarray(v.edges), 900)))) == 1
+    # Every outlier here is a flip: the true relative rotation turned 180 deg about camera y.
+    i, j = v.edges[v.outlier, 0], v.edges[v.outlier, 1]
+    clean = np.swapaxes(v.R_true[i], -1, -2) @ v.R_true[j]
+    flip = np.swapaxes(clean, -1, -2) @ v.R_rel[v.outlier]
+    np.testing.assert_allclose(flip, np.broadcast_to(np.diag([-1.0, 1, -1]), flip.shape), atol=1e-9)
+    # And the cameras look horizontally (optical axis in the xy-plane).
+    assert np.abs(v.R_true[:, 2, 2]).max() < 1e-9

@@ -20,7 +20,9 @@ from ._graph import SyntheticGraph as SyntheticGraph  # noqa: E402
 from ._graph import chain_rotations as chain_rotations  # noqa: E402
 from ._graph import component_labels as component_labels  # noqa: E402
 from ._graph import load_pose_graph as load_pose_graph  # noqa: E402
+from ._graph import random_geometric_graph as random_geometric_graph  # noqa: E402
 from ._graph import synthetic_graph as synthetic_graph  # noqa: E402
+from ._graph import synthetic_view_graph as synthetic_view_graph  # noqa: E402
 from ._graph import ypr_to_matrix as ypr_to_matrix  # noqa: E402
 from ._residuals import chordal_cost as chordal_cost  # noqa: E402
 from ._residuals import edge_angles as edge_angles  # noqa: E402

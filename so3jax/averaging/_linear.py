@@ -7,18 +7,26 @@ for any gamma_a > 0: grounding fixes the gauge exactly while keeping the matrix 
 Laplacian plus a diagonal (which is what the preconditioners need).
 
 Two solvers: ``"direct"``, a dense Cholesky factorisation (n^3 / 3 operations, for up to
-about a thousand nodes), and ``"cg"``, lineax's conjugate gradients on the matrix-free
-operator (O(m) memory and work per iteration) with a Jacobi preconditioner.
+about a thousand nodes), and ``"cg"``, preconditioned conjugate gradients on the
+matrix-free operator (O(m) memory and work per iteration).
+
+The conjugate gradients are written here rather than taken from ``lineax.CG``, whose
+breakdown test |p.Ap| > 100 n eps |r.z| depends on the scale of the preconditioner: it
+returns NaN on healthy SPD systems whenever a step length exceeds 1 / (100 n eps), which
+in float32 is 55 for 500 nodes and below 1 for 1e5 (a multigrid preconditioner that
+under-corrects one weak cut already gets there). Here a step stops the iteration only
+when p.Ap is not positive and finite, and the iterate stays finite.
 """
 
 from __future__ import annotations
 
-from typing import cast
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
-import lineax as lx
 from jax import Array
+
+from ._multigrid import v_cycle
 
 
 def _node_sum(values: Array, index: Array, n: int) -> Array:
@@ -59,8 +67,12 @@ def solve_laplacian(
     method: str,
     rtol: float,
     max_steps: int,
+    hierarchy=None,
 ) -> tuple[Array, Array, Array]:
     """Solve (L_w + diag(ground)) x = b, b of shape (n, d).
+
+    "cg" is preconditioned by a multigrid V-cycle when ``hierarchy`` (from
+    ``_multigrid.build_hierarchy``) is given, by the diagonal otherwise.
 
     Returns:
         (x, converged, iterations): for "direct" always converged in 0 iterations
@@ -73,26 +85,59 @@ def solve_laplacian(
         x = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(A), b)
         return x, jnp.array(True), jnp.array(0, jnp.int32)
     degree = weighted_degree(edges, weights, n) + ground
-    inv_diag = jnp.where(degree > 0, 1 / jnp.where(degree > 0, degree, 1), 1)
-    structure = jax.ShapeDtypeStruct(b.shape, b.dtype)
-    operator = lx.FunctionLinearOperator(
-        lambda x: laplacian_apply(edges, weights, ground, x), structure,
-        tags=lx.positive_semidefinite_tag,
-    )  # fmt: skip
-    jacobi = lx.FunctionLinearOperator(
-        lambda x: x * inv_diag[:, None], structure, tags=lx.positive_semidefinite_tag
+    if hierarchy:
+        precondition = v_cycle(edges, weights, ground, hierarchy)
+    else:
+        inv_diag = jnp.where(degree > 0, 1 / jnp.where(degree > 0, degree, 1), 1)
+
+        def precondition(b):
+            return b * inv_diag[:, None]
+
+    return conjugate_gradients(
+        lambda x: laplacian_apply(edges, weights, ground, x), precondition, b, rtol, max_steps
     )
-    # lineax's default test is elementwise relative to |b|, which never passes where b is
-    # 0 (nodes far from any residual): test the 2-norm against rtol ||b||_2 instead.
-    atol = rtol * two_norm(b) + jnp.finfo(b.dtype).tiny
-    sol = lx.linear_solve(
-        operator,
-        b,
-        lx.CG(rtol=0.0, atol=cast(float, atol), norm=two_norm, max_steps=max_steps),
-        options={"preconditioner": jacobi},
-        throw=False,
-    )
-    return sol.value, sol.result == lx.RESULTS.successful, sol.stats["num_steps"]
+
+
+def conjugate_gradients(
+    apply: Callable[[Array], Array],
+    precondition: Callable[[Array], Array],
+    b: Array,
+    rtol: float,
+    max_steps: int,
+) -> tuple[Array, Array, Array]:
+    """Preconditioned CG for A x = b (A and M SPD, b any shape, one system), from x = 0.
+
+    Stops when ||r||_2 <= rtol ||b||_2 (converged), after ``max_steps``, or on a step
+    with p.Ap not positive and finite (breakdown: not converged, x kept).
+
+    Returns:
+        (x, converged, iterations).
+    """
+    atol = rtol * two_norm(b)
+    zero = jnp.zeros((), b.dtype)
+
+    def cond(state):
+        _, r, _, _, rz, k, broken = state
+        return (k < max_steps) & (two_norm(r) > atol) & (rz > 0) & ~broken
+
+    def body(state):
+        x, r, z, p, rz, k, _ = state
+        Ap = apply(p)
+        pAp = jnp.sum(p * Ap)
+        broken = ~(jnp.isfinite(pAp) & (pAp > 0))
+        alpha = jnp.where(broken, zero, rz / jnp.where(broken, 1, pAp))
+        x = x + alpha * p
+        r = r - alpha * Ap
+        z_new = precondition(r)
+        rz_new = jnp.sum(r * z_new)
+        p = z_new + (rz_new / jnp.where(rz > 0, rz, 1)) * p
+        return x, r, z_new, p, rz_new, k + 1, broken
+
+    z = precondition(b)
+    state = (jnp.zeros_like(b), b, z, z, jnp.sum(b * z), jnp.array(0, jnp.int32), jnp.array(False))
+    x, r, _, _, _, k, broken = jax.lax.while_loop(cond, body, state)
+    converged = (two_norm(r) <= atol) & ~broken & jnp.all(jnp.isfinite(x))
+    return x, converged, k
 
 
 # ---------------------------------------------------------------------------
@@ -151,28 +196,14 @@ def solve_connection(
     else:
         degree = weighted_degree(edges, weights, n)
         inv = jnp.where(free * degree > 0, 1 / jnp.where(free * degree > 0, degree, 1), 1)
-        structure = jax.ShapeDtypeStruct(rhs.shape, dtype)
 
-        def operator_fn(Y):
+        def apply(Y):
             masked = Y * free[:, None, None]
             MY = connection_apply(edges, weights, R_rel, masked) * free[:, None, None]
             return MY + Y * (1 - free)[:, None, None]
 
-        operator = lx.FunctionLinearOperator(
-            operator_fn, structure, tags=lx.positive_semidefinite_tag
+        Y, converged, steps = conjugate_gradients(
+            apply, lambda Y: Y * inv[:, None, None], rhs, rtol, max_steps
         )
-        jacobi = lx.FunctionLinearOperator(
-            lambda Y: Y * inv[:, None, None], structure, tags=lx.positive_semidefinite_tag
-        )
-        atol = rtol * two_norm(rhs) + jnp.finfo(dtype).tiny
-        sol = lx.linear_solve(
-            operator,
-            rhs,
-            lx.CG(rtol=0.0, atol=cast(float, atol), norm=two_norm, max_steps=max_steps),
-            options={"preconditioner": jacobi},
-            throw=False,
-        )
-        Y, converged = sol.value, sol.result == lx.RESULTS.successful
-        steps = sol.stats["num_steps"]
     X = jnp.swapaxes(Y * free[:, None, None] + fixed, -1, -2)
     return X, converged, steps

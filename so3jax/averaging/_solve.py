@@ -1,4 +1,4 @@
-r"""Multiple rotation averaging: chordal initialisation, then robust IRLS on SO(3)^n.
+r"""Multiple rotation averaging: a robust initialisation, then reweighted Gauss-Newton.
 
 Given relative rotations R_k ≈ R_i^T R_j on the edges k = (i, j) of a view graph, find
 absolute rotations R_i minimising
@@ -6,21 +6,22 @@ absolute rotations R_i minimising
     sum_k w_k rho(s_k),   s_k = theta_k^2 (``cost="geodesic"``) or 4 sin^2(theta_k / 2)
                           (``cost="chordal"``: 2 s_k = ||R_i R_k - R_j||_F^2),
 
-theta_k the edge's geodesic error and rho a robust loss (``so3jax.fitting.RobustLoss``;
-least squares without one). Both costs have s_k ≈ theta_k^2, so the loss scale is in
-radians for either.
+theta_k the edge's geodesic error and rho a robust loss (``RobustLoss``). Both costs
+have s_k ≈ theta_k^2, so the loss scale is in radians for either.
 
-1. Initialisation: the chordal relaxation (Martinec and Pajdla 2007): the linear least
-   squares min sum_k w_k ||X_i R_k - X_j||_F^2 over 3x3 matrices, one anchor per
-   connected component held at the identity, then X_i projected to SO(3).
-2. Refinement: iteratively reweighted Gauss-Newton on the world-frame residuals
-   r_k = log(R_i R_k R_j^T) (``edge_residuals``), R_i <- exp(x_i) R_i: each iteration
-   reweights w_k rho'(s_k) ds_k/d(theta_k^2), then solves the grounded Laplacian system
-   (L_w + G) x = -g with the exact gradient g (Chatterjee and Govindu 2013; see
-   ``_residuals`` for why the Laplacian is the Gauss-Newton matrix up to O(theta^2)).
-   With a robust loss the first ``l1_iterations`` use the L1 loss (their L1 start),
-   then the chosen loss. The loop is a ``lax.while_loop``: it stops when no rotation
-   moves by more than ``tol`` radians in an iteration, or after ``max_iterations``.
+The default is robust: an L1 start, the Geman-McClure loss with its scale estimated
+from the residuals (6 sigma), then least squares on the edges within 7 sigma. View
+graphs from image matching always have outliers and their noise level is rarely known;
+on a clean graph the refit is least squares.
+
+1. Initialisation: the chordal relaxation (Martinec and Pajdla 2007), the linear least
+   squares min sum_k p_k w_k ||X_i R_k - X_j||_F^2 over 3x3 matrices, one anchor per
+   connected component held at the identity, X_i projected to SO(3). With a robust loss
+   the prior weights p_k = exp(-(s_k / 3 median s)^2) come from cycle consistency
+   (``_cycles``: CEMP scores s_k of the triangles through each edge), so that outliers
+   do not spoil the start; without one p_k = 1.
+2. Refinement: reweighted Gauss-Newton on the world-frame residuals (``_irls``), each
+   step a weighted graph Laplacian solve, dense or by conjugate gradients.
 
 Gauge: the lowest-index node of every connected component is held at the identity. A
 graph of several components is solved component by component and reported as
@@ -29,9 +30,11 @@ result is ``nonfinite``.
 
 References:
     Martinec and Pajdla, "Robust rotation and translation estimation in multiview
-    reconstruction", CVPR 2007. Carlone et al., "Initialization techniques for 3D
-    SLAM", ICRA 2015. Chatterjee and Govindu, "Efficient and robust large-scale rotation
-    averaging", ICCV 2013; "Robust relative rotation averaging", TPAMI 2017.
+    reconstruction", CVPR 2007. Chatterjee and Govindu, "Efficient and robust
+    large-scale rotation averaging", ICCV 2013; "Robust relative rotation averaging",
+    TPAMI 2017. Shi and Lerman, "Message passing least squares framework and its
+    application to rotation synchronization", ICML 2020. Yang et al., "Graduated
+    non-convexity for robust spatial perception", RA-L 2020.
 """
 
 from __future__ import annotations
@@ -49,15 +52,34 @@ import so3jax as so3
 
 from .._solvers.checks import check_trailing
 from .._solvers.results import RESULTS
-from .._solvers.robust import LossKind, RobustLoss, check_loss
+from .._solvers.robust import LossKind, check_loss
+from ._cycles import cemp_scores, sampled_triangles
 from ._graph import component_labels
+from ._irls import (
+    OUTLIER_SIGMAS,
+    Schedule,
+    chain_factor,
+    loss_at,
+    noise_level,
+    reweighted_gauss_newton,
+    squared_norm,
+)
 from ._linear import solve_connection, solve_laplacian, weighted_degree
+from ._multigrid import build_hierarchy
 from ._residuals import chordal_cost, edge_residuals
 
 LinearSolver = Literal["auto", "direct", "cg"]
 # "auto" factorises densely up to this many unknowns per right-hand side (n for the
 # Laplacian, 3n for the chordal relaxation): d^3 / 3 operations per solve.
-DIRECT_MAX_SIZE = 1000
+DIRECT_MAX_SIZE = 300
+# Damping of the Gauss-Newton steps at nodes whose robust weights have fallen below
+# FLOATING of their prior weights, per unit of prior weighted degree.
+DAMPING, FLOATING = 0.1, 0.25
+# Third nodes tried per edge when looking for triangles.
+TRIANGLE_SAMPLES = 8
+# Least prior weight of an edge: exp(-x^2) underflows in float32 (to exactly 0), which
+# can leave a node with no weight at all and the chordal system singular.
+PRIOR_FLOOR = 1e-3
 
 
 class AveragingOptions(eqx.Module):
@@ -67,29 +89,39 @@ class AveragingOptions(eqx.Module):
     Attributes:
         cost: ``"geodesic"`` (sum of squared angles) or ``"chordal"`` (the Frobenius
             form, which gtsam's Shonan averaging certifies).
-        loss: robust loss of each edge: ``None`` (least squares), ``"huber"``,
-            ``"cauchy"``, ``"geman_mcclure"``, ``"l1"`` or ``"l_half"``.
-        loss_scale: its scale c in radians.
+        loss: robust loss of each edge: ``"geman_mcclure"`` (default), ``"cauchy"``,
+            ``"huber"``, ``"l1"``, ``"l_half"``, or ``None`` (least squares).
+        loss_scale: the loss's scale c in radians; None (default): 6 sigma, with sigma
+            estimated from the residuals every iteration and the scale annealed from
+            4 times that (see ``_irls``).
         l1_iterations: with a loss, iterations of the L1 loss first (0: none).
         l1_scale: the L1 loss's smoothing scale, radians (pseudo-Huber below it).
-        refine: run the refinement (False: the chordal initialisation only).
+        cycle_weights: with a loss, weight the initialisation by cycle consistency.
+        refit: with a loss, finish with least squares on the edges within 7 sigma
+            (``_irls``); False: the robust M-estimate of the loss itself.
+        refine: run the refinement (False: the initialisation only).
         max_iterations: reweighted Gauss-Newton iterations at most.
-        tol: stop when no rotation moves by more than this (radians) in an iteration;
-            None: 1e-10 in float64, 1e-5 in float32.
+        tol: stop when an iteration moves the rotations by at most this (radians) rms
+            and none by more than 100 tol (once the scale has settled); None: 1e-10
+            (float64) or 1e-6 (float32) when the loop ends in least squares (no loss,
+            or the refit), 1e-6 or 1e-5 for a robust M-estimate (``refit=False``),
+            whose reweighting converges linearly.
         linear_solver: ``"direct"`` (dense Cholesky), ``"cg"`` (conjugate gradients,
-            matrix-free) or ``"auto"`` (direct up to 1000 unknowns: 1000 nodes for the
-            refinement, 333 for the chordal relaxation).
-        cg_rtol: relative residual of each CG solve; None: 1e-10 (float64), 1e-6 (float32).
+            matrix-free) or ``"auto"`` (direct up to 300 nodes).
+        cg_rtol: relative residual of each CG solve; None: 1e-10 (float64), 1e-5 (float32,
+            a few hundred eps: a tighter test can stall on rounding).
         cg_max_steps: CG iterations per solve at most.
     """
 
     cost: Literal["geodesic", "chordal"] = eqx.field(static=True, default="geodesic")
-    loss: LossKind = eqx.field(static=True, default=None)
-    loss_scale: float = float(np.deg2rad(5.0))
-    l1_iterations: int = eqx.field(static=True, default=10)
+    loss: LossKind = eqx.field(static=True, default="geman_mcclure")
+    loss_scale: float | None = None
+    l1_iterations: int = eqx.field(static=True, default=5)
     l1_scale: float = 1e-3
+    cycle_weights: bool = eqx.field(static=True, default=True)
+    refit: bool = eqx.field(static=True, default=True)
     refine: bool = eqx.field(static=True, default=True)
-    max_iterations: int = eqx.field(static=True, default=50)
+    max_iterations: int = eqx.field(static=True, default=200)
     tol: float | None = None
     linear_solver: LinearSolver = eqx.field(static=True, default="auto")
     cg_rtol: float | None = None
@@ -113,18 +145,24 @@ class RotationAveraging(eqx.Module):
 
     Attributes:
         R: absolute rotations, (n, 3, 3), each component's anchor at the identity.
-        R_init: the chordal initialisation (or the given ``R_init``), (n, 3, 3).
+        R_init: the initialisation (or the given ``R_init``), (n, 3, 3).
         result: a ``RESULTS`` item: ``successful``; ``nonlinear_max_steps_reached`` (no
             convergence within ``max_iterations``, or a linear solve hit its cap);
             ``disconnected`` (several components, each solved in its own gauge);
             ``nonfinite`` (non-finite measurements, left out).
         iterations: refinement iterations taken.
-        cost: final objective sum_k w_k rho(s_k) with the options' cost and loss.
+        cost: final objective sum_k w_k rho(s_k) with the options' cost and loss (at the
+            final scale).
         chordal_cost: final sum_k w_k ||R_i R_k - R_j||_F^2.
-        weights: final IRLS weights rho'(s_k) of the edges in [0, 1] (1 for least
-            squares; small for edges the robust loss discounts), (m,).
-        history: the objective after each iteration, the first at the
-            initialisation; NaN after the last, (max_iterations + 1,).
+        weights: final robust weights rho'(s_k) of the edges in [0, 1] (1 for least
+            squares; small for edges the loss discounts), (m,).
+        outliers: edges whose final error exceeds 7 sigma, (m,) bool (with the refit:
+            those it left out).
+        noise: sigma, the noise level (radians per axis) estimated from the final
+            residuals' median angle.
+        scale: the loss scale at the end (radians).
+        history: the objective after each iteration (at that iteration's scale), the
+            first at the initialisation; NaN after the last, (max_iterations + 1,).
         linear_steps: CG iterations summed over the solves (0 for direct solves).
     """
 
@@ -135,6 +173,9 @@ class RotationAveraging(eqx.Module):
     cost: Array
     chordal_cost: Array
     weights: Array
+    outliers: Array
+    noise: Array
+    scale: Array
     history: Array
     linear_steps: Array
 
@@ -144,25 +185,10 @@ class RotationAveraging(eqx.Module):
         return self.result == RESULTS.successful
 
 
-def _squared_norm(theta: Array, cost: str) -> Array:
-    """s = theta^2 or 4 sin^2(theta / 2): both ≈ theta^2."""
-    if cost == "geodesic":
-        return theta * theta
-    half = jnp.sin(theta / 2)
-    return 4 * half * half
-
-
-def _chain_factor(theta: Array, cost: str) -> Array:
-    """ds / d(theta^2): 1, or sin(theta) / theta for the chordal s (smooth at 0)."""
-    if cost == "geodesic":
-        return jnp.ones_like(theta)
-    return jnp.sinc(theta / jnp.pi)
-
-
 def _regauge(R: Array, labels: Array) -> Array:
     """Rotate each component so that its anchor is the identity: R_i <- R_a^T R_i (and
     the anchor exactly I)."""
-    anchor = (labels == jnp.arange(labels.shape[0]))[:, None, None]
+    anchor = (labels == jnp.arange(labels.shape[0], dtype=labels.dtype))[:, None, None]
     eye = jnp.broadcast_to(jnp.eye(3, dtype=R.dtype), R.shape)
     return jnp.where(anchor, eye, jnp.swapaxes(R[labels], -1, -2) @ R)
 
@@ -173,13 +199,31 @@ def _solver_choice(options: AveragingOptions, size: int) -> str:
     return options.linear_solver
 
 
+def _cycle_prior(edges: Array, R_rel: Array, active: Array, num_nodes: int) -> Array:
+    """p_k = exp(-(s_k / 3 median s)^2) from the CEMP scores, at least PRIOR_FLOOR; 1 for
+    edges without a triangle."""
+    triangles = sampled_triangles(edges, num_nodes, TRIANGLE_SAMPLES)
+    triangles = triangles._replace(
+        valid=triangles.valid & active[:, None] & active[triangles.near] & active[triangles.far]
+    )
+    score, has = cemp_scores(R_rel, triangles)
+    typical = jnp.nanmedian(jnp.where(has, score, jnp.nan))
+    typical = jnp.where(jnp.isfinite(typical) & (typical > 0), typical, 1.0)
+    prior = jnp.maximum(jnp.exp(-((score / (3 * typical)) ** 2)), PRIOR_FLOOR)
+    return jnp.where(has, prior, 1.0).astype(R_rel.dtype)
+
+
 @eqx.filter_jit
-def _average(edges, R_rel, weights, R_init, num_nodes: int, options: AveragingOptions):
+def _average(edges, R_rel, weights, R_init, hierarchy, num_nodes: int, options: AveragingOptions):
     n, dtype = num_nodes, R_rel.dtype
     single = dtype == jnp.float32
-    tol = (1e-5 if single else 1e-10) if options.tol is None else options.tol
-    cg_rtol = (1e-6 if single else 1e-10) if options.cg_rtol is None else options.cg_rtol
-    method = _solver_choice(options, n)
+    if options.tol is not None:
+        tol = options.tol
+    elif options.loss is None or options.refit:
+        tol = 1e-6 if single else 1e-10
+    else:
+        tol = 1e-5 if single else 1e-6
+    cg_rtol = (1e-5 if single else 1e-10) if options.cg_rtol is None else options.cg_rtol
     eye = jnp.eye(3, dtype=dtype)
 
     finite = jnp.all(jnp.isfinite(R_rel), axis=(-1, -2))
@@ -187,14 +231,17 @@ def _average(edges, R_rel, weights, R_init, num_nodes: int, options: AveragingOp
     base = jnp.where(finite, weights, 0)
     active = base > 0
     labels = component_labels(jnp.where(active[:, None], edges, 0), n)
-    anchors = labels == jnp.arange(n)
+    anchors = labels == jnp.arange(n, dtype=labels.dtype)
     degree = weighted_degree(edges, base, n)
     # Grounding at the anchors (see _linear): any positive value gives the same step.
     ground = jnp.where(anchors, 1 + degree, 0).astype(dtype)
 
     if R_init is None:
+        prior = 1.0
+        if options.loss is not None and options.cycle_weights:
+            prior = _cycle_prior(edges, R_rel, active, n)
         X, init_ok, init_steps = solve_connection(
-            edges, base, R_rel, anchors, _solver_choice(options, 3 * n), cg_rtol,
+            edges, base * prior, R_rel, anchors, _solver_choice(options, 3 * n), cg_rtol,
             options.cg_max_steps,
         )  # fmt: skip
         R_start = jnp.where(anchors[:, None, None], jnp.broadcast_to(eye, X.shape), so3.project(X))
@@ -202,50 +249,36 @@ def _average(edges, R_rel, weights, R_init, num_nodes: int, options: AveragingOp
         init_ok, init_steps = jnp.array(True), jnp.array(0, jnp.int32)
         R_start = _regauge(R_init, labels)
 
-    loss = RobustLoss(options.loss, options.loss_scale)
-    l1 = RobustLoss("l1", options.l1_scale)
-    l1_iterations = options.l1_iterations if options.loss is not None else 0
+    method = _solver_choice(options, n)
 
-    def objective(R):
-        theta = so3.distance(R[edges[:, 0]] @ R_rel, R[edges[:, 1]])
-        return jnp.sum(base * loss.rho(_squared_norm(theta, options.cost)))
+    # Levenberg damping of the nodes whose edges the loss nearly all discounts (mostly
+    # outliers): it leaves the fixed point alone, keeps them from wandering between
+    # iterations, and spares the well-determined nodes, whose long-range (smooth) errors
+    # damping everywhere would slow down.
+    def solve(w, b):
+        weighted = weighted_degree(edges, w, n)
+        shift = ground + jnp.where(weighted < FLOATING * degree, DAMPING * degree, 0)
+        return solve_laplacian(edges, w, shift, b, method, cg_rtol, options.cg_max_steps, hierarchy)
 
-    def irls_weights(r, k):
-        theta = jnp.sqrt(jnp.sum(r * r, axis=-1))
-        s = _squared_norm(theta, options.cost)
-        w = jnp.where(k < l1_iterations, l1.weight(s), loss.weight(s))
-        return w * _chain_factor(theta, options.cost)
+    schedule = Schedule(
+        cost=options.cost,
+        loss=options.loss,
+        scale=options.loss_scale,
+        l1_iterations=options.l1_iterations,
+        l1_scale=options.l1_scale,
+        refit=options.refit,
+        max_iterations=options.max_iterations if options.refine else 0,
+        tol=tol,
+    )
+    state = reweighted_gauss_newton(R_start, edges, R_rel, base, labels, schedule, solve)
+    R = _regauge(state.R, labels)
 
-    def cond(state):
-        k, done = state[1], state[2]
-        return (k < options.max_iterations) & ~done
-
-    def body(state):
-        R, k, _, history, solves_ok, steps = state
-        r = edge_residuals(R, edges, R_rel)
-        w = base * irls_weights(r, k)
-        i, j = edges[:, 0], edges[:, 1]
-        flow = w[:, None] * r
-        g = jax.ops.segment_sum(flow, i, num_segments=n) - jax.ops.segment_sum(flow, j, n)
-        x, ok, used = solve_laplacian(edges, w, ground, -g, method, cg_rtol, options.cg_max_steps)
-        R = so3.lplus(R, x)
-        moved = jnp.max(jnp.sqrt(jnp.sum(x * x, axis=-1)))
-        # Converged: nothing moves; in the L1 stage that only ends the stage.
-        done = (moved <= tol) & (k + 1 >= l1_iterations)
-        history = history.at[k + 1].set(objective(R))
-        return R, k + 1, done | ~jnp.isfinite(moved), history, solves_ok & ok, steps + used
-
-    history = jnp.full(options.max_iterations + 1, jnp.nan, dtype).at[0].set(objective(R_start))
-    state = (R_start, jnp.array(0, jnp.int32), jnp.array(False), history, init_ok, init_steps)
-    if options.refine:
-        state = jax.lax.while_loop(cond, body, state)
-    R, k, done, history, solves_ok, steps = state
-    R = _regauge(R, labels)
-
-    r = edge_residuals(R, edges, R_rel)
-    theta = jnp.sqrt(jnp.sum(r * r, axis=-1))
-    final_w = jnp.where(active, loss.weight(_squared_norm(theta, options.cost)), 0)
-    converged = (done if options.refine else jnp.array(True)) & solves_ok & jnp.all(jnp.isfinite(R))
+    theta = jnp.sqrt(jnp.sum(edge_residuals(R, edges, R_rel) ** 2, axis=-1))
+    s = squared_norm(theta, options.cost)
+    loss = loss_at(schedule, state.scale)
+    noise = noise_level(theta, active)
+    converged = (state.done if options.refine else jnp.array(True)) & state.solves_ok & init_ok
+    converged = converged & jnp.all(jnp.isfinite(R))
     result = RESULTS.where(converged, RESULTS.successful, RESULTS.nonlinear_max_steps_reached)
     result = RESULTS.where(jnp.sum(anchors) == 1, result, RESULTS.disconnected)
     result = RESULTS.where(jnp.all(finite), result, RESULTS.nonfinite)
@@ -253,12 +286,16 @@ def _average(edges, R_rel, weights, R_init, num_nodes: int, options: AveragingOp
         R=R,
         R_init=_regauge(R_start, labels),
         result=result,
-        iterations=k,
-        cost=objective(R),
+        iterations=state.k,
+        cost=jnp.sum(base * loss.rho(s)),
         chordal_cost=chordal_cost(R, edges, R_rel, base),
-        weights=final_w,
-        history=history,
-        linear_steps=steps,
+        weights=jnp.where(active, loss.weight(s) * chain_factor(theta, options.cost), 0),
+        outliers=(state.stage == 2) & active & ~state.inliers
+        | (state.stage != 2) & active & (theta > OUTLIER_SIGMAS * noise),
+        noise=noise,
+        scale=jnp.asarray(state.scale, dtype),
+        history=state.history,
+        linear_steps=init_steps + state.linear_steps,
     )
 
 
@@ -318,6 +355,7 @@ def average_rotations(
         raise ValueError(
             f"{name}: expected integer edges of shape ({m}, 2), got {edges.dtype} {edges.shape}"
         )
+    edges = edges.astype(jnp.int32)  # one index dtype inside, with or without x64
     try:  # a range check where the indices are known (not under a user's jit)
         concrete = np.asarray(edges)
     except jax.errors.TracerArrayConversionError:
@@ -344,10 +382,31 @@ def average_rotations(
         R_init = R_init.astype(dtype)
     if mesh is not None:
         edges, R_rel, weights = _pad_and_shard(edges, R_rel, weights, mesh)
-    solution = _average(edges, R_rel, weights, R_init, num_nodes, options)
+    hierarchy = None
+    if concrete is not None and _solver_choice(options, num_nodes) == "cg":
+        # The multigrid set-up needs the edges on the host; traced edges (a user's jit)
+        # get the diagonal preconditioner, which converges to the same answer.
+        hierarchy = _hierarchy(np.asarray(edges), num_nodes)
+    solution = _average(edges, R_rel, weights, R_init, hierarchy, num_nodes, options)
     if mesh is not None:
-        solution = eqx.tree_at(lambda s: s.weights, solution, solution.weights[:m])
+        keep = (lambda s: s.weights, lambda s: s.outliers)
+        solution = eqx.tree_at(lambda s: (s.weights, s.outliers), solution,
+                               tuple(f(solution)[:m] for f in keep))  # fmt: skip
     return solution
+
+
+_HIERARCHIES: dict = {}
+
+
+def _hierarchy(edges: np.ndarray, num_nodes: int):
+    """The multigrid levels of a graph structure, built once per structure (the last few
+    are kept)."""
+    key = (num_nodes, edges.shape, hash(edges.tobytes()))
+    if key not in _HIERARCHIES:
+        if len(_HIERARCHIES) >= 8:
+            _HIERARCHIES.pop(next(iter(_HIERARCHIES)))
+        _HIERARCHIES[key] = build_hierarchy(edges, num_nodes)
+    return _HIERARCHIES[key]
 
 
 def _pad_and_shard(edges, R_rel, weights, mesh):

@@ -206,7 +206,7 @@ class _TrustRegion(optx.ClassicalTrustRegion):
         one = jnp.ones((), y.dtype)
         return _TrustRegionState(one, 2 * one)
 
-    def step(self, first_step, y, y_eval, f_info: Any, f_eval_info: Any, state):
+    def step(self, first_step, y, y_eval, f_info: Any, f_eval_info: Any, state: Any):
         dtype = y.dtype
         predicted = self.predict_reduction(y_eval - y, f_info)
         cost, cost_eval = f_info.as_min(), f_eval_info.as_min()
