@@ -144,7 +144,7 @@ def from_matrix_fused_raw(R: Array) -> Array:
 
     Inside log, distance or Euler angles XLA fuses these components into the consumer's
     loop. ``from_matrix_raw``'s stacked candidates are faster alone, but a consumer that
-    slices them makes XLA materialise four (..., 4) arrays (log: 2x slower at 1e6).
+    slices them makes XLA materialise four (..., 4) arrays (see benchmarks/report.md).
     """
     columns, choice = _shepperd(R)
     w, x, y, z = (_pick(choice, *(col[i] for col in columns)) for i in range(4))

@@ -26,8 +26,6 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from ._multigrid import v_cycle
-
 
 def _node_sum(values: Array, index: Array, n: int) -> Array:
     return jax.ops.segment_sum(values, index, num_segments=n)
@@ -86,6 +84,8 @@ def solve_laplacian(
         return x, jnp.array(True), jnp.array(0, jnp.int32)
     degree = weighted_degree(edges, weights, n) + ground
     if hierarchy:
+        from ._multigrid import v_cycle  # _multigrid builds on this module's Laplacian
+
         precondition = v_cycle(edges, weights, ground, hierarchy)
     else:
         inv_diag = jnp.where(degree > 0, 1 / jnp.where(degree > 0, degree, 1), 1)

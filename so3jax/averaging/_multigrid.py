@@ -31,6 +31,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ._linear import laplacian_apply as _laplacian
+from ._linear import weighted_degree as _degree
+
 # Stop coarsening at this many aggregates (a dense solve), or when a level shrinks less.
 COARSEST = 200
 MIN_REDUCTION = 1.5
@@ -114,23 +117,6 @@ def build_hierarchy(edges, num_nodes: int, seed: int = 0) -> tuple[Level, ...]:
         )  # fmt: skip
         e, n = pairs, n_coarse
     return tuple(levels)
-
-
-def _degree(edges: Array, w: Array, n: int) -> Array:
-    return jax.ops.segment_sum(w, edges[:, 0], num_segments=n) + jax.ops.segment_sum(
-        w, edges[:, 1], num_segments=n
-    )
-
-
-def _laplacian(edges: Array, w: Array, shift: Array, x: Array) -> Array:
-    """(L_w + diag(shift)) x."""
-    i, j = edges[:, 0], edges[:, 1]
-    n = x.shape[0]
-    flow = w[:, None] * (x[i] - x[j])
-    off = jax.ops.segment_sum(flow, i, num_segments=n) - jax.ops.segment_sum(
-        flow, j, num_segments=n
-    )
-    return off + shift[:, None] * x
 
 
 def v_cycle(edges: Array, weights: Array, ground: Array, hierarchy: tuple[Level, ...]):
