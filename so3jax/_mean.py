@@ -350,5 +350,7 @@ def geodesic_median(
         [0.  0.  0.2]
     """
     R, w, dtype = _prepare_samples("geodesic_median", R, weights)
+    if R.shape[-3] == 0:  # no samples: the identity, as the other means
+        return jnp.broadcast_to(jnp.eye(3, dtype=dtype), (*R.shape[:-3], 3, 3))
     tol = _default_tol(R) if tol is None else tol
     return geodesic_median_raw(R, w, tol, max_iter).astype(dtype)

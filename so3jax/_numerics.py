@@ -58,12 +58,30 @@ def prepare(fn: str, *args: tuple[str, ArrayLike, Sequence[int]]) -> tuple[list[
     arrays = [jnp.asarray(value) for _, value, _ in args]
     for (name, _, trailing), x in zip(args, arrays, strict=True):
         check_shape(fn, name, x, trailing)
+        if jnp.issubdtype(x.dtype, jnp.complexfloating):
+            # jnp's astype would drop the imaginary part with only a warning.
+            raise ValueError(f"so3jax.{fn}: expected {name} to be real, got dtype {x.dtype}")
+    if len(arrays) > 1:
+        named = [(name, x, len(core)) for (name, _, core), x in zip(args, arrays, strict=True)]
+        check_batch(fn, named)
     # Integer arguments take the floating dtype of the others; weakly typed Python
     # floats defer to arrays (result_type on the arrays keeps weak types).
     floats = [x for x in arrays if jnp.issubdtype(x.dtype, jnp.floating)]
     out_dtype = jnp.result_type(*floats) if floats else default_float()
     work = compute_dtype(out_dtype)
     return [x.astype(work) for x in arrays], out_dtype
+
+
+def check_batch(fn: str, named: Sequence[tuple[str, Array, int]]) -> None:
+    """Raise ``ValueError`` unless the batch axes (all but the last ``k``) broadcast."""
+    batches = [tuple(x.shape[: x.ndim - k]) for _, x, k in named]
+    try:
+        np.broadcast_shapes(*batches)
+    except ValueError:
+        listed = ", ".join(f"{name} {b}" for (name, _, _), b in zip(named, batches, strict=True))
+        raise ValueError(
+            f"so3jax.{fn}: the batch axes of its arguments do not broadcast: {listed}"
+        ) from None
 
 
 def broadcast_batch(*pairs: tuple[Array, int]) -> list[Array]:

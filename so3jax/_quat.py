@@ -9,7 +9,11 @@ the matrix code; the public functions check and cast, then call them.
 Non-unit input. ``to_matrix`` and ``apply`` rotate by q / |q| (the 2 / |q|^2 form), so
 they always return a rotation and never scale; ``to_rotvec``, ``distance`` and
 ``slerp`` are blind to the scale of their inputs; ``multiply``, ``conjugate``,
-``inverse``, ``norm``, ``exp`` and ``log`` are the plain algebra.
+``inverse``, ``norm``, ``exp`` and ``log`` are the plain algebra. The scale-blind
+functions (and ``normalize``, ``inverse``, ``norm``, ``log``) divide by the largest
+component first, so they are exact over the whole floating range (1e-30 to 1e30 in
+float32, as ``hypot``); a zero, infinite or NaN quaternion, which is no rotation,
+gives NaN.
 
 Speed. ``multiply`` and ``apply`` are written out component by component (one fused,
 memory-bound loop) behind ``lax.optimization_barrier`` on their inputs: without it, XLA
@@ -35,6 +39,16 @@ from ._typing import Float, Real
 # ---------------------------------------------------------------------------
 # Raw kernels (no checks)
 # ---------------------------------------------------------------------------
+
+
+def rescaled(q: Array) -> tuple[Array, Array]:
+    """q / max_i |q_i| and max_i |q_i|, so that squares neither overflow nor underflow.
+
+    For the scale-blind functions (as ``hypot`` scales by its larger argument). Zero,
+    Inf and NaN give NaN components (0 / 0, Inf / Inf): no rotation is defined.
+    """
+    m = jnp.max(jnp.abs(q), axis=-1, keepdims=True)
+    return q * (1.0 / m), m[..., 0]
 
 
 def _parts(x: Array) -> list[Array]:
@@ -105,14 +119,22 @@ def to_matrix_raw(q: Array) -> Array:
 
 
 def _shepperd(R: Array):
-    """The four candidate columns 4 q_k q of K = 4 q q^T, and the choice of the largest pivot."""
+    """The columns of N = s I + 3 K(R) (= 4 q q^T for a rotation) and the largest pivot.
+
+    K is Bar-Itzhack's symmetric 4x4 matrix, linear in R, whose leading eigenvector is
+    the quaternion of the nearest rotation; s = |R|_F / sqrt(3) (1 for a rotation) in
+    place of Shepperd's constant 1 makes the columns blind to a positive scale of R.
+    """
     r00, r01, r02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
     r10, r11, r12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
     r20, r21, r22 = R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]
-    t0 = 1.0 + r00 + r11 + r22
-    t1 = 1.0 + r00 - r11 - r22
-    t2 = 1.0 - r00 + r11 - r22
-    t3 = 1.0 - r00 - r11 + r22
+    # Written out: a reduction over the two matrix axes would be a loop of its own.
+    frob_sq = sum(e * e for e in (r00, r01, r02, r10, r11, r12, r20, r21, r22))
+    s = jnp.sqrt(frob_sq * (1.0 / 3.0))
+    t0 = s + r00 + r11 + r22
+    t1 = s + r00 - r11 - r22
+    t2 = s - r00 + r11 - r22
+    t3 = s - r00 - r11 + r22
     d21, d02, d10 = r21 - r12, r02 - r20, r10 - r01
     s01, s02, s12 = r01 + r10, r02 + r20, r12 + r21
     columns = [(t0, d21, d02, d10), (d21, t1, s01, s02), (d02, s01, t2, s12), (d10, s02, s12, t3)]
@@ -126,41 +148,46 @@ def _pick(choice, k0, k1, k2, k3):
     return jnp.where(pair, jnp.where(first, k0, k1), jnp.where(second, k2, k3))
 
 
+def _refined_column(R: Array) -> list[Array]:
+    """N c for the largest-pivot column c of N, NaN where det R <= 0.
+
+    For a rotation N c = 4 |c| q q.c: the same quaternion. For R off the rotations by
+    delta, c is O(delta) off the leading eigenvector of N while the other eigenvalues
+    of N are O(delta), so one power step leaves O(delta^2): the quaternion of
+    ``project(R)`` to first order (and its first derivative, off the rotations too).
+    det R <= 0 (reflections, singular matrices) has no nearby rotation: NaN.
+    """
+    columns, choice = _shepperd(R)
+    c = [_pick(choice, *(col[i] for col in columns)) for i in range(4)]
+    q = [sum(columns[j][i] * c[j] for j in range(4)) for i in range(4)]
+    det = (
+        R[..., 0, 0] * (R[..., 1, 1] * R[..., 2, 2] - R[..., 1, 2] * R[..., 2, 1])
+        - R[..., 0, 1] * (R[..., 1, 0] * R[..., 2, 2] - R[..., 1, 2] * R[..., 2, 0])
+        + R[..., 0, 2] * (R[..., 1, 0] * R[..., 2, 1] - R[..., 1, 1] * R[..., 2, 0])
+    )
+    proper = det > 0  # False for NaN
+    return [jnp.where(proper, e, jnp.nan) for e in q]
+
+
 def from_matrix_raw(R: Array) -> Array:
-    """Branchless Shepperd/Markley matrix -> unit quaternion with w >= 0.
-
-    All four candidates 4 q_k q (k = w, x, y, z) are formed; the one with the largest
-    pivot 4 q_k^2 is the best conditioned and is normalised (one square root).
-    """
-    columns, choice = _shepperd(R)
-    cand = _pick(tuple(b[..., None] for b in choice), *(_pack(*col) for col in columns))
-    norm_sq = _pick(choice, *(sum(e * e for e in col) for col in columns))
-    # w >= 0: the sign of the chosen column's w entry.
-    sign = jnp.where(_pick(choice, *(col[0] for col in columns)) < 0, -1.0, 1.0)
-    return cand * (sign * jax.lax.rsqrt(norm_sq))[..., None]
-
-
-def from_matrix_fused_raw(R: Array) -> Array:
-    """``from_matrix_raw`` built component by component for larger kernels.
-
-    Inside ``to_axis_angle`` or the means XLA fuses these components into the consumer's
-    loop; ``from_matrix_raw``'s stacked candidates are faster alone.
-    """
-    columns, choice = _shepperd(R)
-    w, x, y, z = (_pick(choice, *(col[i] for col in columns)) for i in range(4))
+    """Matrix -> unit quaternion with w >= 0 (``_refined_column``, normalised)."""
+    w, x, y, z = _refined_column(R)
     scale = jax.lax.rsqrt(w * w + x * x + y * y + z * z)
     scale = jnp.where(w < 0, -scale, scale)
     return _pack(w * scale, x * scale, y * scale, z * scale)
 
 
+# Inside ``to_axis_angle`` or the means XLA fuses these components into the consumer's loop.
+from_matrix_fused_raw = from_matrix_raw
+
+
 def from_matrix_unnormalized_raw(R: Array) -> Array:
-    """The chosen Shepperd column 4 q_w q (any sign, norm 4 |q_w|): for scale-blind consumers.
+    """``_refined_column`` unnormalised (any sign and scale): for scale-blind consumers.
 
     ``to_rotvec_raw`` is blind to the scale and sign of its input, so ``log`` skips the
     normalisation (an rsqrt whose four users would split XLA's loop in two).
     """
-    columns, choice = _shepperd(R)
-    return _pack(*(_pick(choice, *(col[i] for col in columns)) for i in range(4)))
+    return _pack(*_refined_column(R))
 
 
 def exp_raw(q: Array) -> Array:
@@ -335,7 +362,10 @@ def inverse(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
         [1. 0. 0. 0.]
     """
     (q,), dtype = prepare("quat.inverse", ("q", q, (4,)))
-    return (conjugate_raw(q) / jnp.sum(q * q, axis=-1, keepdims=True)).astype(dtype)
+    u, m = rescaled(q)
+    return (conjugate_raw(u) / (m[..., None] * jnp.sum(u * u, axis=-1, keepdims=True))).astype(
+        dtype
+    )
 
 
 def norm(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch"]:
@@ -352,7 +382,13 @@ def norm(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch"]:
         5.0
     """
     (q,), dtype = prepare("quat.norm", ("q", q, (4,)))
-    return safe_norm(q).astype(dtype)
+    m = jnp.max(jnp.abs(q), axis=-1)
+    positive = m > 0  # False for NaN
+    m_safe = jnp.where(positive, m, 1.0)
+    n = m_safe * safe_norm(q / m_safe[..., None])
+    # Inf anywhere: Inf (hypot's rule), also when another component is NaN.
+    infinite = jnp.any(jnp.isinf(q), axis=-1)
+    return jnp.where(infinite, jnp.inf, jnp.where(positive, n, 0.0 * m)).astype(dtype)
 
 
 def normalize(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
@@ -369,7 +405,8 @@ def normalize(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
         [0.2 0.4 0.4 0.8]
     """
     (q,), dtype = prepare("quat.normalize", ("q", q, (4,)))
-    return (q * jax.lax.rsqrt(jnp.sum(q * q, axis=-1, keepdims=True))).astype(dtype)
+    u, _ = rescaled(q)
+    return (u * jax.lax.rsqrt(jnp.sum(u * u, axis=-1, keepdims=True))).astype(dtype)
 
 
 def exp(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
@@ -377,6 +414,7 @@ def exp(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
 
     exp(a + v) = e^a (cos|v|, sin|v| v / |v|). Smooth at v = 0 (Taylor branch of
     sin t / t in t^2). exp of the pure quaternion (0, w/2) is ``from_rotvec(w)``.
+    A scalar part of -Inf gives the zero quaternion, the limit (as ``np.exp(-inf)``).
 
     Args:
         q: quaternions (a, v), shape (..., 4).
@@ -400,7 +438,8 @@ def log(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
 
     log(q) = (ln|q|, atan2(|v|, w) v / |v|) for q = (w, v) != 0, computed without
     dividing by |v| (accurate at and near v = 0). For a negative real q (v = 0, w < 0)
-    the axis is undefined; the result is (ln|w|, pi, 0, 0). log(0) has scalar part -inf.
+    the axis is undefined; the result is (ln|w|, pi, 0, 0). The input is divided by its
+    largest component first (no overflow of the squares); log(0) is NaN.
 
     Args:
         q: non-zero quaternions (w, x, y, z), shape (..., 4).
@@ -416,7 +455,9 @@ def log(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
         [0.6931 1.5708 0.     0.    ]
     """
     (q,), dtype = prepare("quat.log", ("q", q, (4,)))
-    return log_raw(q).astype(dtype)
+    u, m = rescaled(q)
+    # log(m u) = ln m + log(u): the vector part is blind to the scale.
+    return log_raw(u).at[..., 0].add(jnp.log(m)).astype(dtype)
 
 
 def apply(
@@ -444,7 +485,7 @@ def apply(
         [0. 1. 0.]
     """
     (q, v), dtype = prepare("quat.apply", ("q", q, (4,)), ("v", v, (3,)))
-    return apply_raw(q, v).astype(dtype)
+    return apply_raw(rescaled(q)[0], v).astype(dtype)
 
 
 def to_matrix(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 3 3"]:
@@ -471,22 +512,25 @@ def to_matrix(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 3 3"]:
          [ 0.  0.  1.]]
     """
     (q,), dtype = prepare("quat.to_matrix", ("q", q, (4,)))
-    return to_matrix_raw(q).astype(dtype)
+    return to_matrix_raw(rescaled(q)[0]).astype(dtype)
 
 
 def from_matrix(R: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 4"]:
     r"""Unit quaternion of a rotation matrix, with w >= 0.
 
     Branchless Shepperd (1978) / Markley (2008): the four candidates 4 q_k q are the
-    columns of the symmetric matrix K = 4 q q^T, formed from sums and differences of
-    the entries of R; the column with the largest pivot 4 q_k^2 (1 + tr R or
-    1 + 2 R_kk - tr R) is normalised (one square root). Exact for 180-degree rotations
-    (no division by a vanishing w).
+    columns of the symmetric matrix N = 4 q q^T, formed from sums and differences of
+    the entries of R; the column with the largest pivot 4 q_k^2 (s + tr R or
+    s + 2 R_kk - tr R, s = |R|_F / sqrt(3) = 1) is taken, multiplied by N once more and
+    normalised. Exact for 180-degree rotations (no division by a vanishing w).
 
-    Slightly non-orthogonal R = R0 + E: the result is that normalised column, a unit
-    quaternion within about |E| of the quaternion of the nearest rotation (not the
-    optimum of Bar-Itzhack's eigenvector method; use ``so3jax.project`` first if the
-    nearest rotation is what you need).
+    Matrices that are not rotations: a positive multiple c R gives the quaternion of R
+    (to rounding); a slightly non-orthogonal M = R0 + E gives the quaternion of the
+    nearest rotation ``project(M)`` up to O(|E|^2) (N is Bar-Itzhack's matrix, whose
+    leading eigenvector is that quaternion, and the product by N is one power step);
+    det M <= 0 (a reflection, a singular matrix), which has no nearby rotation, gives
+    NaN. For M far from a rotation with det M > 0, use ``so3jax.project`` first.
+    ``log``, ``to_axis_angle`` and ``euler.from_matrix`` share this extraction.
 
     Args:
         R: rotation matrices, shape (..., 3, 3).
@@ -544,7 +588,7 @@ def to_rotvec(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 3"]:
         [ 0.     -1.287   0.    ]
     """
     (q,), dtype = prepare("quat.to_rotvec", ("q", q, (4,)))
-    return to_rotvec_raw(q).astype(dtype)
+    return to_rotvec_raw(rescaled(q)[0]).astype(dtype)
 
 
 def canonicalize(q: Real[ArrayLike, "*batch 4"]) -> Float[Array, "*batch 4"]:
@@ -636,7 +680,7 @@ def slerp(
          [0.  0.  2. ]]
     """
     (q0, q1, t), dtype = prepare("quat.slerp", ("q0", q0, (4,)), ("q1", q1, (4,)), ("t", t, ()))
-    return slerp_raw(q0, q1, t).astype(dtype)
+    return slerp_raw(rescaled(q0)[0], rescaled(q1)[0], t).astype(dtype)
 
 
 def distance(
@@ -661,7 +705,7 @@ def distance(
         1.0
     """
     (q0, q1), dtype = prepare("quat.distance", ("q0", q0, (4,)), ("q1", q1, (4,)))
-    return distance_raw(q0, q1).astype(dtype)
+    return distance_raw(rescaled(q0)[0], rescaled(q1)[0]).astype(dtype)
 
 
 def random(
