@@ -23,7 +23,10 @@ nav:
       - SO(3) on matrices: api/so3.md
       - Quaternions (so3jax.quat): api/quat.md
       - Euler angles (so3jax.euler): api/euler.md
+      - Modified Rodrigues parameters (so3jax.mrp): api/mrp.md
       - Other representations: api/representations.md
+      - Finite groups: api/groups.md
+      - Interpolation and splines: api/interpolation.md
       - Averaging and alignment: api/averaging.md
       - Interop: api/interop.md
       - Pose fitting (so3jax.fitting): api/fitting.md

@@ -6,14 +6,19 @@ and broadcasts over leading batch axes. Matrices are (..., 3, 3), rotation vecto
 """
 
 from . import euler as euler
+from . import mrp as mrp
 from . import quat as quat
 from ._align import align_vectors as align_vectors
 from ._align import align_vectors_rmsd as align_vectors_rmsd
 from ._align import umeyama as umeyama
+from ._groups import reduce as reduce
+from ._groups import rotation_group as rotation_group
 from ._interop import from_jaxlie as from_jaxlie
 from ._interop import from_scipy as from_scipy
 from ._interop import to_jaxlie as to_jaxlie
 from ._interop import to_scipy as to_scipy
+from ._interp import keyframe_slerp as keyframe_slerp
+from ._interp import rotation_spline as rotation_spline
 from ._mean import chordal_mean as chordal_mean
 from ._mean import geodesic_mean as geodesic_mean
 from ._mean import geodesic_median as geodesic_median

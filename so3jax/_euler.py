@@ -49,15 +49,42 @@ VALID_SEQS = tuple(s.upper() for s in _PROPER + _TAIT_BRYAN) + _PROPER + _TAIT_B
 _LOCK_RTOL_ULPS = 2.0
 
 
+def _is_short_seq(seq: object) -> bool:
+    """One or two letters from xyz, all upper or all lower case, consecutive ones different."""
+    return (
+        isinstance(seq, str)
+        and 1 <= len(seq) <= 2
+        and (set(seq) <= set("xyz") or set(seq) <= set("XYZ"))
+        and all(a != b for a, b in zip(seq[:-1], seq[1:], strict=True))
+    )
+
+
 def parse_seq(fn: str, seq: str) -> tuple[tuple[int, int, int], bool]:
     """Axis indices (x=0, y=1, z=2) and ``extrinsic`` of a sequence, checked at trace time."""
     if not isinstance(seq, str) or seq not in VALID_SEQS:
+        # A general rotation needs three angles; scipy's as_euler also takes three letters only.
+        short = " (one- and two-axis sequences only for to_matrix)" if _is_short_seq(seq) else ""
         raise ValueError(
-            f"so3jax.{fn}: seq must be one of {', '.join(VALID_SEQS)} "
+            f"so3jax.{fn}: seq must be a string of three letters{short}, "
+            f"one of {', '.join(VALID_SEQS)} "
             f"(uppercase intrinsic, lowercase extrinsic), got {seq!r}"
         )
     axes = cast("tuple[int, int, int]", tuple("xyz".index(ch) for ch in seq.lower()))
     return axes, seq.islower()
+
+
+def _parse_any_seq(fn: str, seq: str) -> tuple[tuple[int, ...], bool]:
+    """As ``parse_seq``, also accepting the one- and two-axis sequences of ``to_matrix``."""
+    if _is_short_seq(seq):
+        return tuple("xyz".index(ch) for ch in seq.lower()), seq.islower()
+    if not isinstance(seq, str) or seq not in VALID_SEQS:
+        raise ValueError(
+            f"so3jax.{fn}: seq must be a string of 1 to 3 letters from xyz, all uppercase "
+            "(intrinsic) or all lowercase (extrinsic), no two consecutive equal: "
+            "X, Y, Z, XY, XZ, YX, YZ, ZX, ZY, their lowercase, "
+            f"or one of {', '.join(VALID_SEQS)}; got {seq!r}"
+        )
+    return parse_seq(fn, seq)
 
 
 def _product(p: list, q: list) -> list:
@@ -82,6 +109,22 @@ def _product(p: list, q: list) -> list:
         combine((1, mul(pw, qy)), (-1, mul(px, qz)), (1, mul(py, qw)), (1, mul(pz, qx))),
         combine((1, mul(pw, qz)), (1, mul(px, qy)), (-1, mul(py, qx)), (1, mul(pz, qw))),
     ]
+
+
+def _to_matrix_short_raw(angles: Array, axes: tuple[int, ...], extrinsic: bool) -> Array:
+    """``to_matrix_raw`` for one or two axes."""
+    factors = []
+    for n, ax in enumerate(axes):
+        half = 0.5 * angles[..., n]
+        s, c = sinc_cos(half * half)
+        q: list = [c, None, None, None]
+        q[1 + ax] = half * s
+        factors.append(q)
+    if extrinsic:
+        factors = factors[::-1]
+    q = factors[0] if len(factors) == 1 else _product(factors[0], factors[1])
+    zero = jnp.zeros_like(angles[..., 0])
+    return quat_to_matrix_raw(jnp.stack([zero if c is None else c for c in q], axis=-1))
 
 
 def to_matrix_raw(angles: Array, axes: tuple[int, int, int], extrinsic: bool) -> Array:
@@ -198,15 +241,20 @@ def to_matrix(angles: Real[ArrayLike, "*batch 3"], seq: str) -> Float[Array, "*b
 
     Intrinsic "ABC": R = R_A(a0) R_B(a1) R_C(a2); extrinsic "abc": R = R_c(a2) R_b(a1)
     R_a(a0), with the counter-clockwise elementary rotations ``rx``, ``ry``, ``rz``.
+    One or two axes as in scipy's ``from_euler``: "AB" gives R_A(a0) R_B(a1), "ab"
+    gives R_b(a1) R_a(a0), "a" or "A" gives R_a(a0).
     Example: yaw, pitch, roll as in the "3D Rotations" lecture,
     R = Ry(yaw) Rx(pitch) Rz(roll), is ``to_matrix(jnp.stack([yaw, pitch, roll], -1), "YXZ")``;
     at pitch = pi/2 only yaw - roll is determined (gimbal lock, see ``from_matrix``).
 
     Args:
-        angles: Euler angles in radians, shape (..., 3), in the order of ``seq``.
-        seq: three letters from xyz, no two consecutive equal; uppercase intrinsic,
-            lowercase extrinsic (as in scipy). A Python string, checked at trace time
-            (static under jit: ``jax.jit(f, static_argnames="seq")`` or a closure).
+        angles: Euler angles in radians, shape (..., len(seq)), in the order of ``seq``.
+            The last axis is the angle axis also for one axis: shape (..., 1) (scipy
+            also takes shape (N,) there, so3jax does not).
+        seq: one to three letters from xyz, no two consecutive equal; uppercase
+            intrinsic, lowercase extrinsic (as in scipy). A Python string, checked at
+            trace time (static under jit: ``jax.jit(f, static_argnames="seq")`` or a
+            closure).
 
     Returns:
         Rotation matrices, shape (..., 3, 3).
@@ -219,10 +267,25 @@ def to_matrix(angles: Real[ArrayLike, "*batch 3"], seq: str) -> Float[Array, "*b
         >>> R = so3.euler.to_matrix(jnp.array([yaw, pitch, roll]), "YXZ")
         >>> print(bool(jnp.allclose(R, so3.ry(yaw) @ so3.rx(pitch) @ so3.rz(roll), atol=1e-6)))
         True
+        >>> R = so3.euler.to_matrix(jnp.array([0.3, 0.2]), "ZY")  # two axes
+        >>> print(bool(jnp.allclose(R, so3.rz(0.3) @ so3.ry(0.2), atol=1e-6)))
+        True
     """
-    axes, extrinsic = parse_seq("euler.to_matrix", seq)
-    (angles,), dtype = prepare("euler.to_matrix", ("angles", angles, (3,)))
-    return to_matrix_raw(angles, axes, extrinsic).astype(dtype)
+    axes, extrinsic = _parse_any_seq("euler.to_matrix", seq)
+    if len(axes) == 3:
+        (angles,), dtype = prepare("euler.to_matrix", ("angles", angles, (3,)))
+        return to_matrix_raw(angles, cast("tuple[int, int, int]", axes), extrinsic).astype(dtype)
+    n = len(axes)
+    shape = jnp.shape(angles)
+    if not shape or shape[-1] != n:
+        # Name the seq: the number of angles and of letters disagree, either may be wrong.
+        raise ValueError(
+            f"so3jax.euler.to_matrix: expected angles of shape (..., {n}) for seq {seq!r} "
+            f"(one angle per letter), got shape {tuple(shape)}; three angles take a "
+            f"three-letter seq, one of {', '.join(VALID_SEQS)}"
+        )
+    (angles,), dtype = prepare("euler.to_matrix", ("angles", angles, (n,)))
+    return _to_matrix_short_raw(angles, axes, extrinsic).astype(dtype)
 
 
 def from_matrix(R: Real[ArrayLike, "*batch 3 3"], seq: str) -> Float[Array, "*batch 3"]:

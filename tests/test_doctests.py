@@ -100,8 +100,8 @@ def test_doc_pages(page):
 
 
 def _public_functions() -> dict[str, object]:
-    """Every public function: so3jax.NAME, so3jax.quat.NAME, so3jax.euler.NAME and those
-    of the solver subpackages."""
+    """Every public function: so3jax.NAME, so3jax.quat.NAME, so3jax.euler.NAME,
+    so3jax.mrp.NAME and those of the solver subpackages."""
     from so3jax import averaging, fitting
 
     out = {}
@@ -109,6 +109,7 @@ def _public_functions() -> dict[str, object]:
         ("so3", so3jax),
         ("so3.quat", so3jax.quat),
         ("so3.euler", so3jax.euler),
+        ("so3.mrp", so3jax.mrp),
         ("fitting", fitting),
         ("averaging", averaging),
     ]:

@@ -88,7 +88,9 @@ SCRIPT = textwrap.dedent(
     checked, skipped, failures = [], [], []
     for qualname, fn in public():
         spec = parse(fn)
-        if spec is None or qualname in ("so3.to_scipy",):  # to_scipy: host object out
+        # to_scipy: host object out; keyframes need increasing 1-D times, not random ones.
+        unfit = ("so3.to_scipy", "so3.keyframe_slerp", "so3.rotation_spline")
+        if spec is None or qualname in unfit:
             skipped.append(qualname)
             continue
         arrays, others = spec
@@ -153,7 +155,7 @@ ANNOTATED = {
             "right_jacobian_inverse", "rminus", "rplus", "rx", "ry", "rz", "slerp",
             "to_axis_angle", "to_jaxlie", "vee",
             "from_6d", "to_6d", "align_vectors", "align_vectors_rmsd", "umeyama",
-            "chordal_mean", "geodesic_mean", "geodesic_median",
+            "chordal_mean", "geodesic_mean", "geodesic_median", "reduce",
         ]
     ),
     *(f"so3.euler.{name}" for name in ["to_matrix", "from_matrix", "is_gimbal_locked"]),
