@@ -1,21 +1,28 @@
 r"""Point-set alignment: Kabsch/Wahba rotations and Umeyama similarities.
 
 Both rest on one kernel: the rotation maximising tr(R^T H) for a 3x3 correlation
-matrix H = sum_i w_i a_i b_i^T, which is the nearest rotation to H (``project``),
-with a documented answer where H does not fix the rotation (rank 1 or 0).
+matrix H = sum_i w_i a_i b_i^T, which is the nearest rotation to H, with a
+documented answer where H does not fix the rotation (rank 1 or 0). It comes from an
+SVD of H, not from Horn's closed form (``_polar``): that one finds the top root of a
+quartic whose coefficients lose the rotation about the dominant axis when s_2 << s_1
+(0.3 rad off in float32 on a noise-free 100:1:1 point cloud, 0.5 rad in float64 at
+s_1 / s_2 = 5e12), while the SVD keeps it to the rounding of the data.
 """
 
 from __future__ import annotations
 
+from typing import Literal, overload
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
 from ._numerics import broadcast_batch, eps, prepare, safe_sqrt
 from ._quat import to_matrix_raw
-from ._skew import cross
-from ._so3 import _project_raw, matvec_raw, transpose
+from ._skew import cross, hat_raw
+from ._so3 import matvec_raw, transpose
 from ._typing import Float, Real
 
 # ---------------------------------------------------------------------------
@@ -64,39 +71,109 @@ def _unit(v: Array) -> tuple[Array, Array]:
 def minimal_rotation_raw(x: Array, y: Array) -> Array:
     r"""The smallest rotation taking unit x to unit y.
 
-    Its quaternion is (|x + y|^2 / 2, x times y) up to scale (the half-way rotation;
-    |x + y|^2 / 2 = 1 + x.y without cancellation). For y = -x any half-turn about an
-    axis perpendicular to x is minimal; the axis x times e_k, with e_k the coordinate
-    axis least aligned with x, is taken.
+    Its quaternion is (|x + y|^2 / 2, x times (x + y)) up to scale (the half-way
+    rotation; |x + y|^2 / 2 = 1 + x.y and x times (x + y) = x times y, both without
+    cancellation, so the axis stays orthogonal to x up to y = -x). For y = -x (q = 0) any half-turn
+    about an axis perpendicular to x is minimal; the axis x times e_k, with e_k the
+    coordinate axis least aligned with x, is taken (as scipy does).
     """
     h = x + y
     w = 0.5 * jnp.sum(h * h, axis=-1, keepdims=True)
-    q = jnp.concatenate([w, cross(x, y)], axis=-1)
+    q = jnp.concatenate([w, cross(x, h)], axis=-1)
     k = jnp.argmin(jnp.abs(x), axis=-1)
     e = jax.nn.one_hot(k, 3, dtype=x.dtype)
     perp, _ = _unit(cross(x, e))
     q_half_turn = jnp.concatenate([jnp.zeros_like(w), perp], axis=-1)
-    antiparallel = w < eps(x)
+    # |q|^2 >= eps^4 stays a normal number, so the 2 / |q|^2 of to_matrix_raw is exact.
+    antiparallel = jnp.sum(q * q, axis=-1, keepdims=True) < eps(x) ** 4
     return to_matrix_raw(jnp.where(antiparallel, q_half_turn, q))
 
 
-def kabsch_raw(H: Array) -> Array:
-    r"""argmax over rotations of tr(R^T H), for correlation matrices H of shape (..., 3, 3).
+def _det(M: Array) -> Array:
+    return jnp.sum(M[..., 0, :] * cross(M[..., 1, :], M[..., 2, :]), axis=-1)
 
-    Rank >= 2 (the generic case): R = U diag(1, 1, det(U V^T)) V^T from H = U S V^T,
-    through ``_project_raw`` whose derivative stays finite for repeated singular values.
-    Rank 1 (s_2 <= 1e3 eps s_1: all a_i on one line and all b_i on one line, or n = 1):
-    only the direction v_1 -> u_1 is fixed; the smallest such rotation is returned.
-    H = 0 (no data, zero weights): the identity.
+
+@jax.custom_jvp
+def _svd_rotation(H: Array, U: Array, Vt: Array) -> tuple[Array, Array]:
+    """R = U diag(1, 1, d) V^T and s = (s_1, s_2, d s_3), d = det(U V^T), from H = U S V^T."""
+    d = jnp.where(_det(U) * _det(Vt) < 0, -1.0, 1.0)
+    signs = jnp.stack([jnp.ones_like(d), jnp.ones_like(d), d], axis=-1)
+    U = U * signs[..., None, :]
+    R = U @ Vt
+    s = jnp.einsum("...ji,...jk,...ik->...i", U, H, Vt)  # u_i^T H v_i
+    return R, s
+
+
+@_svd_rotation.defjvp
+def _svd_rotation_jvp(primals, tangents):
+    # The derivative of the polar factor (as in _polar): dR = R [w]x with
+    # (tr(S) I - S) w = vee(R^T dH - dH^T R), S = R^T H = V diag(s) V^T, solved in the
+    # V frame where tr(S) I - S = diag(s_2 + s_3, s_1 + s_3, s_1 + s_2). Finite for
+    # repeated singular values; singular only where the minimiser is not unique.
+    H, U, Vt = primals
+    dH = tangents[0]
+    R, s = _svd_rotation(H, U, Vt)
+    V = transpose(Vt)
+    Uc = R @ V
+    ds = jnp.einsum("...ji,...jk,...ik->...i", Uc, dH, Vt)
+    X = transpose(R) @ dH
+    B = X - transpose(X)
+    rhs = jnp.stack([B[..., 2, 1], B[..., 0, 2], B[..., 1, 0]], axis=-1)
+    pair_sums = jnp.stack([s[..., 1] + s[..., 2], s[..., 0] + s[..., 2], s[..., 0] + s[..., 1]], -1)
+    w = matvec_raw(V, matvec_raw(Vt, rhs) / pair_sums)
+    return (R, s), (R @ hat_raw(w), ds)
+
+
+def _slack(n: int, x: Array) -> float:
+    """(8 + sqrt(n)) eps: a few roundings per product, the sum's error growing like sqrt(n)."""
+    return (8.0 + n**0.5) * eps(x)
+
+
+def rounding_floor(w: Array, a: Array, b: Array) -> Array:
+    """G = (8 + sqrt(n)) eps sum_i |w_i| |a_i| |b_i|^T (entrywise |.|), bounding |fl(H) - H|."""
+    a, b, w = jax.lax.stop_gradient((a, b, w))
+    G = jnp.einsum("...n,...ni,...nj->...ij", jnp.abs(w), jnp.abs(a), jnp.abs(b))
+    return _slack(a.shape[-2], a) * G
+
+
+def kabsch_raw(H: Array, G: Array) -> tuple[Array, Array, Array]:
+    r"""argmax over rotations of tr(R^T H) for H (..., 3, 3), with H's signed singular values.
+
+    The rank is decided against the rounding floor G (``rounding_floor``): the rounding
+    of the data and of the sum H = sum_i w_i a_i b_i^T moves entry (j, k) of H by at most
+    about G_jk, so H's error in the plane of the two smaller singular directions is at
+    most tol_2 = || |U_2|^T G |V_2| || (U_2, V_2 their singular vectors, entrywise |.|),
+    and its norm by at most tol_1 = |G|. An error in the dominant entries of H (large
+    weights, long vectors) thus does not hide a well-measured second direction.
+
+    Rank >= 2 (s_2 > tol_2): R = U diag(1, 1, det(U V^T)) V^T from H = U S V^T, with the
+    polar factor's derivative (finite for repeated singular values). Rank 1 (s_2 <= tol_2,
+    s_1 > tol_1: all a_i on one line, all b_i on one line, to rounding): only v_1 -> u_1
+    is fixed; the smallest such rotation is returned. Rank 0 (s_1 <= tol_1: no data): I.
+    Non-finite H: NaN (the SVD never sees it; LAPACK's can hang on Inf/NaN).
+
+    Returns:
+        (R, s, generic): s = (s_1, s_2, det(U V^T) s_3), and whether the rank is >= 2.
     """
-    # The SVD here only decides the case and supplies fixed directions: its own
-    # derivative is NaN for repeated singular values, so none flows through it.
-    U, s, Vt = jnp.linalg.svd(jax.lax.stop_gradient(H))
-    zero = s[..., 0] == 0
-    rank1 = ~zero & (s[..., 1] <= 1e3 * eps(H) * s[..., 0])
-    generic = ~(zero | rank1)
+    finite = jnp.all(jnp.isfinite(H), axis=(-2, -1))
     eye = jnp.broadcast_to(jnp.eye(3, dtype=H.dtype), H.shape)
-    R_generic = _project_raw(jnp.where(generic[..., None, None], H, eye))
+    H = jnp.where(finite[..., None, None], H, eye)
+    # R is blind to a positive scale: H / max |H_jk| keeps the SVD and the unit vectors
+    # below clear of overflow.
+    m = jax.lax.stop_gradient(jnp.max(jnp.abs(H), axis=(-2, -1)))
+    m = jnp.where(m > 0, m, 1.0)[..., None, None]
+    H, G = H / m, jnp.where(finite[..., None, None], G, 0.0) / m
+    # The SVD decides the case and gives the directions; its own derivative is NaN for
+    # repeated singular values, so none flows through it.
+    U, s, Vt = jnp.linalg.svd(jax.lax.stop_gradient(H))
+    tol_2 = jnp.sqrt(
+        jnp.sum((jnp.abs(U[..., :, 1:]).mT @ G @ jnp.abs(Vt[..., 1:, :]).mT) ** 2, axis=(-2, -1))
+    )
+    zero = s[..., 0] <= jnp.sqrt(jnp.sum(G * G, axis=(-2, -1)))
+    rank1 = ~zero & (s[..., 1] <= tol_2)
+    generic = ~(zero | rank1)
+    g = generic[..., None, None]
+    R_generic, s = _svd_rotation(jnp.where(g, H, eye), jnp.where(g, U, eye), jnp.where(g, Vt, eye))
     # Rank 1: H = s_1 u_1 v_1^T. H v_1 and H^T u_1 (fixed v_1, u_1) carry the right
     # first-order change of u_1 and v_1.
     a_dir, _ = _unit(matvec_raw(H, Vt[..., 0, :]))
@@ -105,7 +182,53 @@ def kabsch_raw(H: Array) -> Array:
     use_dirs = rank1[..., None]
     R_line = minimal_rotation_raw(jnp.where(use_dirs, b_dir, e_x), jnp.where(use_dirs, a_dir, e_x))
     R = jnp.where(rank1[..., None, None], R_line, eye)
-    return jnp.where(generic[..., None, None], R_generic, R)
+    R = jnp.where(g, R_generic, R)
+    R = jnp.where(finite[..., None, None], R, jnp.nan)
+    return R, jnp.where(finite[..., None], s * m[..., 0], jnp.nan), generic
+
+
+def _primary_raw(a: Array, b: Array, w: Array, primary: Array) -> Array:
+    """Align pair ``primary`` (a one-hot mask) exactly, the rest (weights w) best about it.
+
+    R = R_phi R_0: R_0 the smallest rotation taking b_p to a_p (unit), then the angle
+    phi about p = a_p maximising sum_i w_i a_i . R_phi c_i, c_i = R_0 b_i: the direction
+    of (sum_i w_i c_i'.a_i', sum_i w_i p.(c_i' x a_i')) with c_i' = p x c_i, a_i' = p x a_i
+    (scipy's align-constrain step, without its cancellation). Rounding moves these
+    sums by about eps sum_i w_i (|c_i| |a_i'| + |c_i'| |a_i|) (times 8 + sqrt(n), as
+    ``rounding_floor``); below that (no pair off the axis) phi = 0 and R = R_0. A zero
+    primary vector gives NaN.
+    """
+    k = jnp.argmax(primary, axis=-1)[..., None, None]
+    a_p, a_ok = _unit(jnp.take_along_axis(a, k, axis=-2)[..., 0, :])
+    b_p, b_ok = _unit(jnp.take_along_axis(b, k, axis=-2)[..., 0, :])
+    R0 = minimal_rotation_raw(b_p, a_p)
+    c = jnp.einsum("...ij,...nj->...ni", R0, b)
+    # Through the components off the axis, p x c_i and p x a_i: no cancellation.
+    axis = a_p[..., None, :]
+    c_off, a_off = cross(axis, c), cross(axis, a)
+    cos_sum = jnp.sum(w * jnp.sum(c_off * a_off, axis=-1), axis=-1)
+    sin_sum = jnp.sum(w * jnp.sum(cross(c_off, a_off) * axis, axis=-1), axis=-1)
+    norm = jax.lax.stop_gradient(
+        jnp.sqrt(jnp.sum(c * c, axis=-1) * jnp.sum(a_off * a_off, axis=-1))
+        + jnp.sqrt(jnp.sum(c_off * c_off, axis=-1) * jnp.sum(a * a, axis=-1))
+    )
+    tol = _slack(a.shape[-2], a) * jnp.sum(jnp.abs(w) * norm, axis=-1)
+    # Scaled by the larger part first: their squares can overflow in float32.
+    big = jnp.maximum(jnp.abs(cos_sum), jnp.abs(sin_sum))
+    none = big <= tol  # no pair off the axis; NaN stays NaN
+    x = cos_sum / jnp.where(none, 1.0, big)
+    y = sin_sum / jnp.where(none, 1.0, big)
+    inv = jax.lax.rsqrt(jnp.where(none, 1.0, x * x + y * y))
+    cos_phi = jnp.where(none, 1.0, x * inv)[..., None, None]
+    sin_phi = jnp.where(none, 0.0, y * inv)[..., None, None]
+    K = hat_raw(a_p)
+    R_phi = (
+        jnp.broadcast_to(jnp.eye(3, dtype=a.dtype), K.shape)
+        + sin_phi * K
+        + (1.0 - cos_phi) * (K @ K)
+    )
+    ok = (a_ok & b_ok)[..., None, None]
+    return jnp.where(ok, R_phi @ R0, jnp.nan)
 
 
 def _weighted_sum(w: Array, x: Array) -> Array:
@@ -113,30 +236,69 @@ def _weighted_sum(w: Array, x: Array) -> Array:
     return jnp.einsum("...n,...nk->...k", w, x)
 
 
-def _safe_ratio(num: Array, den: Array) -> Array:
-    """num / den, and 0 where den == 0 (no data), with finite gradients."""
-    positive = den > 0
-    return jnp.where(positive, num / jnp.where(positive, den, 1.0), 0.0)
+def _ratio(num: Array, den: Array, empty: float) -> Array:
+    """num / den, and ``empty`` where den == 0 (no data); NaN stays NaN; finite gradients."""
+    none = den == 0
+    return jnp.where(none, empty, num / jnp.where(none, 1.0, den))
 
 
 def _prepare_pairs(fn: str, a: ArrayLike, b: ArrayLike, weights: ArrayLike | None):
+    shape_a: tuple[int, ...] = tuple(np.shape(a))
+    shape_b: tuple[int, ...] = tuple(np.shape(b))
+    paired = len(shape_a) >= 2 and len(shape_b) >= 2 and shape_a[-1] == shape_b[-1] == 3
+    if paired and shape_a[-2:-1] != shape_b[-2:-1]:  # pairs: sample axes match, never broadcast
+        raise ValueError(
+            f"so3jax.{fn}: expected a and b of shapes (..., n, 3) with the same n, "
+            f"got shapes {shape_a} and {shape_b}"
+        )
     (a, b), dtype = prepare(fn, ("a", a, (3,)), ("b", b, (3,)))
     check_samples(fn, "a", a, (3,))
     check_samples(fn, "b", b, (3,))
-    a, b = broadcast_batch((a, 1), (b, 1))
     w = prepare_weights(fn, weights, a.shape[-2], a.dtype)
-    a, b, w = broadcast_batch((a, 1), (b, 1), (w, 0))
-    return a, b, w, dtype
+    a, b, w = broadcast_batch((a, 2), (b, 2), (w, 1))
+    # Negative weights have no least-squares meaning (scipy raises): NaN, as NaN weights.
+    return a, b, jnp.where(w < 0, jnp.nan, w), dtype
 
 
-def align_vectors_raw(a: Array, b: Array, w: Array) -> tuple[Array, Array]:
-    """Kabsch rotation and weighted RMS residual on prepared, broadcast arrays."""
-    H = jnp.einsum("...n,...ni,...nj->...ij", w, a, b)
-    R = kabsch_raw(H)
+def align_vectors_raw(a: Array, b: Array, w: Array, weighted: bool = True):
+    """Rotation on prepared, broadcast arrays, and what rmsd and sensitivity need.
+
+    ``weighted=False`` (all weights one) skips the primary-pair branch for n > 1.
+    Returns (R, H, s, generic, w_fit, primary_count).
+    """
+    n = a.shape[-2]
+    # One pair is aligned exactly as a primary pair (scipy does the same).
+    primary = jnp.isposinf(w) if n > 1 else jnp.ones(w.shape, dtype=bool)
+    w_fit = jnp.where(jnp.isposinf(w), 0.0, w)  # finite: no NaN from the unused branch
+    H = jnp.einsum("...n,...ni,...nj->...ij", w_fit, a, b)
+    R, s, generic = kabsch_raw(H, rounding_floor(w_fit, a, b))
+    count = jnp.sum(primary, axis=-1)
+    if weighted or n == 1:
+        R_primary = _primary_raw(a, b, jnp.where(primary, 0.0, w_fit), primary)
+        R = jnp.where((count > 0)[..., None, None], R_primary, R)
+        invalid = (count > 1) | jnp.any(jnp.isnan(w), axis=-1)
+        R = jnp.where(invalid[..., None, None], jnp.nan, R)
+    return R, H, s, generic, w_fit, count
+
+
+def _rmsd(a: Array, b: Array, R: Array, w_fit: Array) -> Array:
     residual = a - jnp.einsum("...ij,...nj->...ni", R, b)
-    sq = jnp.einsum("...n,...ni,...ni->...", w, residual, residual)
-    rmsd = safe_sqrt(_safe_ratio(sq, jnp.sum(w, axis=-1)))
-    return R, rmsd
+    sq = jnp.einsum("...n,...ni,...ni->...", w_fit, residual, residual)
+    return safe_sqrt(_ratio(sq, jnp.sum(w_fit, axis=-1), 0.0))
+
+
+def _sensitivity(H: Array, s: Array, generic: Array, w: Array, count: Array) -> Array:
+    """scipy's mean(w) (kappa I + H H^T) / zeta from the signed singular values s."""
+    s1, s2, s3 = s[..., 0], s[..., 1], s[..., 2]
+    zeta = (s1 + s2) * (s2 + s3) * (s3 + s1)
+    kappa = s1 * s2 + s2 * s3 + s3 * s1
+    defined = generic & (zeta > 0)
+    scale = jnp.mean(w, axis=-1) / jnp.where(defined, zeta, 1.0)
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=H.dtype), H.shape)
+    sens = scale[..., None, None] * (kappa[..., None, None] * eye + H @ transpose(H))
+    sens = jnp.where(defined[..., None, None], sens, jnp.inf)
+    undefined = jnp.isnan(zeta) | (count > 0)
+    return jnp.where(undefined[..., None, None], jnp.nan, sens)
 
 
 # ---------------------------------------------------------------------------
@@ -144,11 +306,33 @@ def align_vectors_raw(a: Array, b: Array, w: Array) -> tuple[Array, Array]:
 # ---------------------------------------------------------------------------
 
 
+@overload
 def align_vectors(
     a: Real[ArrayLike, "*#batch n 3"],
     b: Real[ArrayLike, "*#batch n 3"],
     weights: Real[ArrayLike, "*#batch n"] | None = None,
-) -> Float[Array, "*#batch 3 3"]:
+    *,
+    return_sensitivity: Literal[False] = False,
+) -> Float[Array, "*#batch 3 3"]: ...
+
+
+@overload
+def align_vectors(
+    a: Real[ArrayLike, "*#batch n 3"],
+    b: Real[ArrayLike, "*#batch n 3"],
+    weights: Real[ArrayLike, "*#batch n"] | None = None,
+    *,
+    return_sensitivity: Literal[True],
+) -> tuple[Float[Array, "*#batch 3 3"], Float[Array, "*#batch 3 3"]]: ...
+
+
+def align_vectors(
+    a: Real[ArrayLike, "*#batch n 3"],
+    b: Real[ArrayLike, "*#batch n 3"],
+    weights: Real[ArrayLike, "*#batch n"] | None = None,
+    *,
+    return_sensitivity: bool = False,
+) -> Float[Array, "*#batch 3 3"] | tuple[Float[Array, "*#batch 3 3"], Float[Array, "*#batch 3 3"]]:
     r"""The rotation best aligning b to a (Kabsch; Wahba's problem).
 
     R = argmin over SO(3) of sum_i w_i |a_i - R b_i|^2 = argmax tr(R^T H) with
@@ -157,10 +341,23 @@ def align_vectors(
     not centred (see ``umeyama`` for point sets with a translation). Argument order
     as in scipy's ``Rotation.align_vectors(a, b)``: R maps b onto a.
 
-    Degenerate data get a fixed answer, never NaN: if all a_i lie on one line and all
-    b_i on one line (n = 1 included), the rotation about that line is free and the
-    smallest rotation taking the dominant b direction to the a direction is returned
-    (scipy does the same for one pair); with no data (all weights zero) the identity.
+    Primary pair (as scipy): one weight ``inf`` aligns that pair exactly (b_p / |b_p|
+    onto a_p / |a_p|) and chooses the rotation about a_p that best aligns the others,
+    the limit of a large finite weight. One pair (n = 1) is aligned the same way: the
+    smallest rotation taking b to a, whatever its weight.
+
+    Rank-deficient data get a fixed answer. Rank is decided against the rounding
+    floor of H, G = (8 + sqrt(n)) eps sum_i w_i |a_i| |b_i|^T (entrywise |.|: each
+    product rounds a few times, the sum's error grows like sqrt(n)), which bounds
+    |fl(H) - H| entrywise: if s_2 <= || |U_2|^T G |V_2| || (U_2, V_2 the two smaller
+    singular directions), all a_i lie on one line and all b_i on one line to rounding,
+    the rotation about that line is free and the smallest rotation taking the b
+    direction to the a direction is returned; if s_1 <= |G| (no data, all weights
+    zero) the identity. Ill-conditioned full-rank data (a long thin cloud, one large
+    weight) stay on the general path.
+
+    Values never raise; where scipy raises they give NaN: NaN or Inf in a or b, NaN or
+    negative weights, more than one infinite weight, a zero primary vector.
 
     Derivatives (jvp, vjp) are finite wherever the minimiser is unique, including
     noise-free data with repeated singular values; they are undefined where it is
@@ -169,25 +366,45 @@ def align_vectors(
 
     Args:
         a: target vectors, shape (..., n, 3).
-        b: source vectors, shape (..., n, 3); leading axes broadcast with a's.
-        weights: non-negative weights, shape (..., n), default all ones; cast to the
-            data's dtype.
+        b: source vectors, shape (..., n, 3): the same n; leading axes broadcast.
+        weights: non-negative weights, at most one ``inf`` (primary pair), shape
+            (..., n), default all ones; cast to the data's dtype.
+        return_sensitivity: also return scipy's sensitivity matrix.
 
     Returns:
-        R, shape (..., 3, 3). For the residual too use ``align_vectors_rmsd``.
+        R, shape (..., 3, 3); with ``return_sensitivity``, (R, sensitivity), the latter
+        (..., 3, 3) as scipy's: mean(w) (kappa I + H H^T) / zeta with the signed
+        singular values s = (s_1, s_2, det(U V^T) s_3), kappa = s_1 s_2 + s_2 s_3 + s_3 s_1,
+        zeta = (s_1 + s_2)(s_2 + s_3)(s_3 + s_1): proportional to the covariance of the
+        error rotation vector, in a's frame. It is ``inf`` where the rotation is not
+        fixed (rank <= 1, or zeta = 0) and NaN with a primary pair or one pair (scipy
+        raises there) and for NaN input. For the residual use ``align_vectors_rmsd``.
 
     References:
         Kabsch 1976, Acta Cryst. A32; Wahba 1965, SIAM Review 7(3);
-        Markley 1988, J. Astronaut. Sci. 36(3).
+        Markley 1993, J. Astronaut. Sci. 41(2) (the sensitivity).
 
     Examples:
         >>> b = jnp.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
         >>> a = so3.apply(so3.rz(0.5), b)
         >>> print(so3.log(so3.align_vectors(a, b)).round(4))
         [0.  0.  0.5]
+        >>> a = jnp.array([[0.0, 1.0, 0.0], [0.0, 1.0, 1.0], [0.0, 1.0, 1.0]])
+        >>> b = jnp.array([[1.0, 0.0, 0.0], [1.0, 1.1, 0.0], [1.0, 0.9, 0.0]])
+        >>> R, sensitivity = so3.align_vectors(a, b, return_sensitivity=True)
+        >>> print(sensitivity.round(4))
+        [[0.2 0.  0. ]
+         [0.  1.5 1. ]
+         [0.  1.  1. ]]
+        >>> R = so3.align_vectors(a[:2], b[:2], jnp.array([jnp.inf, 1.0]))  # a_0 = R b_0
+        >>> print(so3.apply(R, b[:2]).round(4))
+        [[0.  1.  0. ]
+         [0.  1.  1.1]]
     """
     a, b, w, dtype = _prepare_pairs("align_vectors", a, b, weights)
-    R, _ = align_vectors_raw(a, b, w)
+    R, H, s, generic, _, count = align_vectors_raw(a, b, w, weights is not None)
+    if return_sensitivity:
+        return R.astype(dtype), _sensitivity(H, s, generic, w, count).astype(dtype)
     return R.astype(dtype)
 
 
@@ -199,13 +416,15 @@ def align_vectors_rmsd(
     r"""``align_vectors`` and its weighted root-mean-square residual.
 
     rmsd = sqrt(sum_i w_i |a_i - R b_i|^2 / sum_i w_i), computed from the residuals
-    themselves (exact to rounding for noise-free data). scipy's ``rssd`` is
-    rmsd * sqrt(sum_i w_i). With no data (all weights zero) rmsd = 0.
+    themselves (exact to rounding for noise-free data), over the pairs of finite
+    weight (a primary pair is left out, as in scipy's rssd). scipy's ``rssd`` is
+    rmsd * sqrt(sum_i w_i). With no data (all weights zero) rmsd = 0; NaN where R is.
 
     Args:
         a: target vectors, shape (..., n, 3).
         b: source vectors, shape (..., n, 3).
-        weights: non-negative weights, shape (..., n), default all ones.
+        weights: non-negative weights, at most one ``inf``, shape (..., n), default all
+            ones.
 
     Returns:
         (R, rmsd): shapes (..., 3, 3) and (...).
@@ -218,8 +437,8 @@ def align_vectors_rmsd(
         [0.     0.     1.5708] 1.0
     """
     a, b, w, dtype = _prepare_pairs("align_vectors_rmsd", a, b, weights)
-    R, rmsd = align_vectors_raw(a, b, w)
-    return R.astype(dtype), rmsd.astype(dtype)
+    R, _, _, _, w_fit, _ = align_vectors_raw(a, b, w, weights is not None)
+    return R.astype(dtype), _rmsd(a, b, R, w_fit).astype(dtype)
 
 
 def umeyama(
@@ -237,13 +456,14 @@ def umeyama(
     (= tr(D S) / sigma_b^2), t = mu_a - s R mu_b. ``with_scale=False`` fixes s = 1: the
     rigid (Kabsch) fit, 6 degrees of freedom instead of 7.
 
-    Degenerate data: R as in ``align_vectors`` (smallest rotation if the centred
-    points are collinear, identity if they coincide); s = 1 where the b points
-    coincide (sigma_b = 0).
+    Degenerate data: R as in ``align_vectors`` on the centred points, with its rank
+    tolerance (smallest rotation if they are collinear, identity if they coincide);
+    s = 1 where the b points coincide (sigma_b = 0). Weights must be finite and
+    non-negative; NaN, Inf or negative weights, and NaN or Inf points, give NaN.
 
     Args:
         a: target points, shape (..., n, 3).
-        b: source points, shape (..., n, 3).
+        b: source points, shape (..., n, 3): the same n; leading axes broadcast.
         weights: non-negative weights, shape (..., n), default all ones.
         with_scale: estimate s (similarity) or fix s = 1 (rigid motion).
 
@@ -263,20 +483,17 @@ def umeyama(
     """
     a, b, w, dtype = _prepare_pairs("umeyama", a, b, weights)
     total = jnp.sum(w, axis=-1)
-    mu_a = _safe_ratio(_weighted_sum(w, a), total[..., None])
-    mu_b = _safe_ratio(_weighted_sum(w, b), total[..., None])
+    mu_a = _ratio(_weighted_sum(w, a), total[..., None], 0.0)
+    mu_b = _ratio(_weighted_sum(w, b), total[..., None], 0.0)
     a_c = a - mu_a[..., None, :]
     b_c = b - mu_b[..., None, :]
     H = jnp.einsum("...n,...ni,...nj->...ij", w, a_c, b_c)
-    R = kabsch_raw(H)
+    R, _, _ = kabsch_raw(H, rounding_floor(w, a_c, b_c))
     if with_scale:
         var_b = jnp.einsum("...n,...ni,...ni->...", w, b_c, b_c)
-        spread = var_b > 0
         # The common factor 1/W cancels in tr(R^T Sigma) / sigma_b^2.
-        s = jnp.where(
-            spread, jnp.einsum("...ij,...ij->...", R, H) / jnp.where(spread, var_b, 1.0), 1.0
-        )
+        s = _ratio(jnp.einsum("...ij,...ij->...", R, H), var_b, 1.0)
     else:
-        s = jnp.ones(R.shape[:-2], dtype=R.dtype)
+        s = jnp.where(jnp.isnan(R[..., 0, 0]), jnp.nan, jnp.ones(R.shape[:-2], dtype=R.dtype))
     t = mu_a - s[..., None] * matvec_raw(R, mu_b)
     return s.astype(dtype), R.astype(dtype), t.astype(dtype)

@@ -6,6 +6,11 @@ constructions, a float64 NumPy transcription of Umeyama 1991, finite differences
 
 from __future__ import annotations
 
+import re
+import subprocess
+import sys
+import textwrap
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -256,21 +261,294 @@ def test_align_dtypes():
     assert so3.align_vectors(np.ones((2, 3), int), np.ones((2, 3), int)).dtype == jnp.float64
 
 
-def test_align_shape_errors():
-    a = np.zeros((5, 3))
-    with pytest.raises(
-        ValueError, match=r"so3jax\.align_vectors: expected a of shape \(\.\.\., 3\)"
-    ):
-        so3.align_vectors(np.zeros((5, 2)), a)
-    with pytest.raises(
-        ValueError,
-        match=r"so3jax\.align_vectors_rmsd: expected b of shape "
-        r"\(\.\.\., n, 3\), got shape \(3,\)",
-    ):
-        so3.align_vectors_rmsd(a, np.zeros(3))
-    with pytest.raises(
-        ValueError,
-        match=r"so3jax\.umeyama: expected weights of shape \(\.\.\., n\) "
-        r"with n = 5, got shape \(4,\)",
-    ):
-        so3.umeyama(a, a, np.ones(4))
+# ---------------------------------------------------------------------------
+# Random problems, sensitivity, primary pair: scipy float64 on the same data
+# ---------------------------------------------------------------------------
+
+EPS32 = float(np.finfo(np.float32).eps)
+_WITH_SENSITIVITY = jax.jit(lambda a, b, w: so3.align_vectors(a, b, w, return_sensitivity=True))
+
+
+def _random_problems(k: int = 200, n: int = 7, seed: int = 21):
+    """Noisy problems, a third of them mirrored (det(U V^T) = -1), as float32-exact data."""
+    g = rng(seed)
+    b = g.normal(size=(k, n, 3))
+    R0 = Rotation.random(k, rng=rng(seed)).as_matrix()
+    a = np.einsum("kij,knj->kni", R0, b) + 0.3 * g.normal(size=(k, n, 3))
+    a[::3] *= np.array([1.0, 1.0, -1.0])
+    w = g.uniform(0.1, 2.0, size=(k, n))
+    # Exactly representable in float32: both dtypes solve the same problem.
+    return [x.astype(np.float32).astype(np.float64) for x in (a, b, w)]
+
+
+def _conditioning(a, b, w):
+    """sum w |a| |b| / min(s_i + s_j) (signed s): float32 rounding moves R by ~ eps times it."""
+    H = np.einsum("kn,kni,knj->kij", w, a, b)
+    U, s, Vt = np.linalg.svd(H)
+    s[:, 2] *= np.sign(np.linalg.det(U @ Vt))
+    scale = np.einsum("kn,kn,kn->k", w, np.linalg.norm(a, axis=-1), np.linalg.norm(b, axis=-1))
+    return scale / np.minimum(s[:, 1] + s[:, 2], s[:, 0] + s[:, 2])
+
+
+def test_random_problems_and_sensitivity_match_scipy(dtype):
+    a, b, w = _random_problems()
+    R, sens = _WITH_SENSITIVITY(*(jnp.asarray(x, dtype) for x in (a, b, w)))
+    assert R.dtype == sens.dtype == dtype
+    refs = [Rotation.align_vectors(*x, return_sensitivity=True) for x in zip(a, b, w, strict=True)]
+    R_ref = np.stack([r[0].as_matrix() for r in refs])
+    sens_ref = np.stack([r[-1] for r in refs])
+    err = rotation_angle_error(R, R_ref)
+    sens_err = np.abs(np.asarray(sens, np.float64) - sens_ref).max((1, 2))
+    sens_err /= np.abs(sens_ref).max((1, 2))
+    if dtype == np.float64:
+        assert err.max() <= 1e-13
+        assert sens_err.max() <= 1e-12
+    else:
+        # Backward stable: within 2 eps of the problem's conditioning (measured 1.6),
+        # which is <= 1e-6 for the well-conditioned ones.
+        cond = _conditioning(a, b, w)
+        assert np.all(err <= 2 * EPS32 * cond)
+        assert err[cond < 4].max() <= 1e-6
+        assert sens_err.max() <= 1e-5
+    # The docstring example of scipy: exact numbers.
+    a_doc = np.array([[0.0, 1.0, 0.0], [0.0, 1.0, 1.0], [0.0, 1.0, 1.0]])
+    b_doc = np.array([[1.0, 0.0, 0.0], [1.0, 1.1, 0.0], [1.0, 0.9, 0.0]])
+    _, sens_doc = _WITH_SENSITIVITY(a_doc, b_doc, np.ones(3))
+    expected = np.array([[0.2, 0.0, 0.0], [0.0, 1.5, 1.0], [0.0, 1.0, 1.0]])
+    np.testing.assert_allclose(np.asarray(sens_doc), expected, atol=1e-13)
+    # The default call's result is the same rotation.
+    R_only = jax.jit(so3.align_vectors)(*(jnp.asarray(x, dtype) for x in (a, b, w)))
+    assert R_only.dtype == dtype
+    np.testing.assert_allclose(np.asarray(R_only), np.asarray(R), atol=0, rtol=0)
+
+
+def test_primary_pair_matches_scipy(dtype):
+    a, b, w = _random_problems(k=100, seed=22)
+    k = a.shape[0]
+    idx = rng(22).integers(0, a.shape[1], size=k)
+    idx[0::4] = idx[1::4] = 0
+    # Some primary pairs antiparallel (a_p = -2 b_p), some parallel to another pair.
+    a[0::4, 0] = -2.0 * b[0::4, 0]
+    b[1::4, 1], a[1::4, 1] = 3.0 * b[1::4, 0], -0.5 * a[1::4, 0]
+    w[np.arange(k), idx] = np.inf
+    R, rmsd = jax.jit(so3.align_vectors_rmsd)(*(jnp.asarray(x, dtype) for x in (a, b, w)))
+    refs = [Rotation.align_vectors(*x) for x in zip(a, b, w, strict=True)]
+    R_ref = np.stack([r[0].as_matrix() for r in refs])
+    rssd = np.array([r[1] for r in refs])
+    err = rotation_angle_error(R, R_ref)
+    tol = 1e-13 if dtype == np.float64 else 2e-6
+    if dtype == np.float64:
+        assert err.max() <= tol
+    else:
+        # Conditioning of the angle about the primary axis: sum w |c| |a| over the norm
+        # of the weighted (cos, sin) sums (c = R b), plus the primary alignment's own
+        # rounding; float32 stays within 3 eps of that (measured 2.2).
+        w_sec = np.where(np.isinf(w), 0.0, w)
+        p = a[np.arange(k), idx] / np.linalg.norm(a[np.arange(k), idx], axis=-1, keepdims=True)
+        c = np.einsum("kij,knj->kni", R_ref, b)
+        c_off, a_off = np.cross(p[:, None], c), np.cross(p[:, None], a)
+        cos = np.einsum("kn,kn->k", w_sec, np.sum(c_off * a_off, -1))
+        sin = np.einsum("kn,kn->k", w_sec, np.sum(np.cross(c_off, a_off) * p[:, None], -1))
+        size = np.einsum(
+            "kn,kn,kn->k", w_sec, np.linalg.norm(c, axis=-1), np.linalg.norm(a, axis=-1)
+        )
+        cond = size / np.hypot(cos, sin)
+        assert np.all(err <= 3 * EPS32 * (1 + cond))
+        assert err[cond < 4].max() <= 1e-6
+    finite_total = np.where(np.isinf(w), 0.0, w).sum(-1)
+    np.testing.assert_allclose(np.asarray(rmsd) * np.sqrt(finite_total), rssd, atol=10 * tol)
+    # The primary pair is aligned exactly: R b_p is along a_p.
+    R = np.asarray(R, np.float64)
+    rows = np.arange(k)
+    primary = np.argmax(np.isinf(w), axis=-1)
+    mapped = np.einsum("kij,kj->ki", R, b[rows, primary])
+    target = a[rows, primary]
+    unit = target / np.linalg.norm(target, axis=-1, keepdims=True)
+    mapped /= np.linalg.norm(mapped, axis=-1, keepdims=True)
+    assert np.abs(mapped - unit).max() <= (1e-14 if dtype == np.float64 else 1e-6)
+
+
+def test_primary_pair_degenerate_cases():
+    g = rng(23)
+    b = g.normal(size=(4, 3))
+    R0 = Rotation.random(rng=rng(23)).as_matrix()
+    a = b @ R0.T + 0.1 * g.normal(size=(4, 3))
+    inf = np.inf
+    # Rows: primary; a large finite weight (approaches it, as scipy states); others all
+    # along the primary axis (rotation about it free: the smallest rotation taking b_0
+    # onto a_0, scipy's one-pair answer); then NaN rows (scipy raises): two infinite
+    # weights, a negative weight, a NaN weight, a zero primary vector; last a plain fit.
+    A = np.stack([a] * 7)
+    B = np.stack([b] * 7)
+    A[2, 1:], B[2, 1:] = [2.0 * a[0], -a[0], 0.5 * a[0]], [2.0 * b[0], -b[0], 3.0 * b[0]]
+    A[6, 0] = 0.0
+    W = np.array(
+        [[inf, 1, 1, 1], [1e9, 1, 1, 1], [inf, 1, 1, 1], [inf, inf, 1, 1],
+         [1, -1, 1, 1], [1, np.nan, 1, 1], [inf, 1, 1, 1]]
+    )  # fmt: skip
+    A, B, W = (
+        np.concatenate([A, a[None]]),
+        np.concatenate([B, b[None]]),
+        np.concatenate([W, [[1.0] * 4]]),
+    )
+    R, sens = _WITH_SENSITIVITY(A, B, W)
+    R, sens = np.asarray(R), np.asarray(sens)
+    assert rotation_angle_error(R[0], R[1]) <= 1e-7
+    ref = Rotation.align_vectors(a[:1], b[:1])[0]
+    assert rotation_angle_error(R[2], ref.as_matrix()) <= 1e-13
+    assert np.isnan(R[3:7]).all() and np.isfinite(R[7]).all()
+    # Sensitivity: NaN with a primary pair (scipy raises); finite for the plain fit.
+    assert np.isnan(sens[[0, 2, 3, 4, 5, 6]]).all() and np.isfinite(sens[[1, 7]]).all()
+    rmsd = np.asarray(jax.jit(so3.align_vectors_rmsd)(A, B, W)[1])
+    assert np.isnan(rmsd[3:7]).all() and np.isfinite(rmsd[[0, 1, 2, 7]]).all()
+    # Collinear data (rotation about the line free): inf; one pair: NaN (scipy raises).
+    _, sens_line = _WITH_SENSITIVITY(A[2, 1:], B[2, 1:], np.ones(3))
+    _, sens_one = _WITH_SENSITIVITY(a[:1], b[:1], np.ones(1))
+    assert np.isposinf(np.asarray(sens_line)).all() and np.isnan(np.asarray(sens_one)).all()
+
+
+def test_minimal_rotation_near_antiparallel_pair():
+    """One pair: R b = a / |a| exactly, about an axis orthogonal to both, down to a = -b."""
+    g = rng(24)
+    x = g.normal(size=(8, 3))
+    x /= np.linalg.norm(x, axis=-1, keepdims=True)
+    p = np.cross(x, g.normal(size=(8, 3)))
+    p /= np.linalg.norm(p, axis=-1, keepdims=True)
+    delta = np.array([0.0, 1e-15, 1e-12, 1e-9, 1e-6, 1e-3, 1.0, 3.0])[:, None]
+    y = -x + delta * p
+    R = np.asarray(jax.jit(so3.align_vectors)(y[:, None, :], x[:, None, :]))
+    y_unit = y / np.linalg.norm(y, axis=-1, keepdims=True)
+    assert np.abs(np.einsum("kij,kj->ki", R, x) - y_unit).max() <= 1e-15
+    rotvec = Rotation.from_matrix(R).as_rotvec()
+    assert np.abs(np.sum(rotvec * x, axis=-1)).max() <= 1e-15  # axis orthogonal to x
+    # Angle pi - theta, theta = 2 asin(|x + y| / 2) in float64.
+    h = np.linalg.norm(x + y_unit, axis=-1)
+    theta = np.pi - 2 * np.arcsin(h / 2)
+    np.testing.assert_allclose(np.linalg.norm(rotvec, axis=-1), theta, atol=1e-15, rtol=0)
+
+
+# ---------------------------------------------------------------------------
+# Regressions: ill-conditioned full-rank data taken as collinear
+# ---------------------------------------------------------------------------
+
+
+def test_ill_conditioned_data_not_taken_as_collinear():
+    R_true = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    # A long vector and a short one, float32: was rz(90 deg), rmsd 1.
+    a = np.array([[0.0, 100.0, 0.0], [0.0, 1.0, 1.0]], np.float32)
+    b = np.array([[100.0, 0.0, 0.0], [1.0, 1.0, 0.0]], np.float32)
+    R, rmsd = jax.jit(so3.align_vectors_rmsd)(a, b)
+    assert rotation_angle_error(R, R_true) <= 1e-6 and float(rmsd) <= 1e-5
+    # One large weight, float64: was 1.57 rad off from w = 5e12 on; scipy is right.
+    a = np.array([[0.0, 1.0, 0.0], [0.0, 1.0, 1.0]])
+    b = np.array([[1.0, 0.0, 0.0], [1.0, 1.0, 0.0]])
+    weights = np.array([[w_big, 1.0] for w_big in [4e12, 5e12, 1e14, 1e20, 1e200]])
+    R = jax.jit(so3.align_vectors)(np.broadcast_to(a, (5, 2, 3)), b, weights)
+    assert rotation_angle_error(R, R_true).max() <= 1e-13
+    for w_big in weights:
+        ref = Rotation.align_vectors(a, b, w_big)[0]
+        assert rotation_angle_error(R_true, ref.as_matrix()) <= 1e-13
+    # umeyama on noise-free elongated clouds (a corridor, a road scan), float32: was
+    # 0.36 and 1.9 rad off. The float32 data's own rounding limits R to ~eps * 100.
+    g = rng(25)
+    for shape in [(100.0, 1.0, 1.0), (70.0, 1.0, 0.7)]:
+        b = g.normal(size=(200, 3)) * np.array(shape)
+        R0 = Rotation.random(rng=rng(25)).as_matrix()
+        a = (b @ R0.T + np.array([5.0, -3.0, 2.0])).astype(np.float32)
+        b = b.astype(np.float32)
+        s, R, t = jax.jit(so3.umeyama)(a, b)
+        assert rotation_angle_error(R, R0) <= 1e-5
+        s_ref, R_ref, _ = _umeyama_reference(
+            a.astype(np.float64), b.astype(np.float64), np.ones(200)
+        )
+        assert rotation_angle_error(R, R_ref) <= 1e-5
+        assert abs(float(s) - s_ref) <= 1e-5
+
+
+# ---------------------------------------------------------------------------
+# NaN / Inf, shape errors
+# ---------------------------------------------------------------------------
+
+
+def test_nan_and_inf_propagate_without_leaking():
+    a, b, w, _ = _noisy_pairs(n=6)
+    bad = []
+    for value in (np.nan, np.inf):
+        for x in (a, b):
+            x_bad = x.copy()
+            x_bad[2, 1] = value
+            bad.append((x_bad, b) if x is a else (a, x_bad))
+    # A last bad row: NaN weights (gave rmsd 0 and scale 1); then a clean row.
+    A = np.stack([p[0] for p in bad] + [a, a])
+    B = np.stack([p[1] for p in bad] + [b, b])
+    W = np.stack([w] * 4 + [np.where(np.arange(6) == 3, np.nan, w), w])
+    R, rmsd = jax.jit(so3.align_vectors_rmsd)(A, B, W)
+    s, R_u, t = jax.jit(so3.umeyama)(A, B, W)
+    _, sens = _WITH_SENSITIVITY(A, B, W)
+    for out in (R, rmsd, s, R_u, t, sens):
+        out = np.asarray(out)
+        assert np.isnan(out[:-1]).all()
+        assert np.isfinite(out[-1]).all()
+
+
+def test_non_finite_input_returns_promptly():
+    """LAPACK's SVD can loop on Inf/NaN: run eager and jitted calls in a subprocess."""
+    code = textwrap.dedent(
+        """
+        import jax
+        jax.config.update("jax_enable_x64", True)
+        import numpy as np
+        import so3jax as so3
+        for dtype, value in ((np.float32, np.inf), (np.float64, np.nan)):
+            a = np.ones((4, 3), dtype) * np.arange(4)[:, None]
+            a[1, 2] = value
+            b = np.eye(4, 3, dtype=dtype) + 1
+            for fn in (so3.align_vectors, jax.jit(so3.align_vectors)):
+                assert np.isnan(np.asarray(fn(a, b))).all()
+            assert np.isnan(np.asarray(jax.jit(so3.umeyama)(a, b)[1])).all()
+        print("done")
+        """
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert out.returncode == 0 and "done" in out.stdout, out.stderr[-2000:]
+
+
+PAIRS = "expected a and b of shapes (..., n, 3) with the same n, got shapes"
+
+
+@pytest.mark.parametrize(
+    ("fn", "a_shape", "b_shape", "w_shape", "message"),
+    [
+        ("align_vectors", (5, 2), (5, 3), None, "expected a of shape (..., 3), got shape (5, 2)"),
+        ("align_vectors_rmsd", (5, 3), (3,), None, "expected b of shape (..., n, 3), got shape"),
+        ("umeyama", (5, 3), (5, 3), (4,), "expected weights of shape (..., n) with n = 5, got"),
+        ("align_vectors", (2, 3), (1, 3), None, f"{PAIRS} (2, 3) and (1, 3)"),
+        ("align_vectors_rmsd", (4, 2, 3), (4, 3, 3), None, f"{PAIRS} (4, 2, 3) and (4, 3, 3)"),
+        ("umeyama", (1, 3), (6, 3), None, f"{PAIRS} (1, 3) and (6, 3)"),
+    ],
+)  # fmt: skip
+def test_align_shape_errors(fn, a_shape, b_shape, w_shape, message):
+    weights = None if w_shape is None else np.ones(w_shape)
+    with pytest.raises(ValueError, match=re.escape(f"so3jax.{fn}: {message}")):
+        getattr(so3, fn)(np.zeros(a_shape), np.zeros(b_shape), weights)
+
+
+def test_primary_pair_gradients():
+    """Gradients through the primary branch match central differences, and the unused
+    branch (an infinite weight in H) leaks no NaN."""
+    a, b, w, _ = _noisy_pairs(n=5, seed=26)
+    weights = np.where(np.arange(5) == 2, np.inf, w)
+    C = rng(26).normal(size=(3, 3))
+
+    def f(a_):
+        return jnp.sum(so3.align_vectors(a_, b, weights) * C)
+
+    grad = np.asarray(jax.jit(jax.grad(f))(a))
+    assert_finite(grad, "grad with a primary pair")
+    h = 1e-6
+    steps = h * np.eye(a.size).reshape(a.size, *a.shape)
+    f_batch = jax.jit(jax.vmap(f))
+    fd = (np.asarray(f_batch(a + steps)) - np.asarray(f_batch(a - steps))) / (2 * h)
+    np.testing.assert_allclose(grad, fd.reshape(a.shape), atol=1e-8)
