@@ -11,6 +11,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -226,21 +227,38 @@ def test_least_squares_is_far_off_with_outliers_on_a_local_graph():
 
 
 def test_jit_and_vmap_over_graphs_equal_single_calls():
+    """Traced indices out of range (N, -1, 2^33, which a cast to int32 would wrap to 0)
+    cannot raise: their edges are left out and reported, the rest solved as without them."""
     graphs = [averaging.synthetic_graph(N, degree=DEGREE, noise_deg=3.0, seed=s) for s in (1, 2, 3)]
     options = averaging.AveragingOptions()
     single = [averaging.average_rotations(g.edges, g.R_rel, N, options=options) for g in graphs]
-    edges = jnp.stack([jnp.asarray(g.edges) for g in graphs])
-    R_rel = jnp.stack([jnp.asarray(g.R_rel) for g in graphs])
+    edges = [g.edges.copy() for g in graphs] + [graphs[0].edges.copy(), graphs[1].edges.copy()]
+    # Not chain edges (synthetic_graph starts with a chain): the graphs stay connected.
+    edges[3][N + 3, 1], edges[4][N + 5, 0] = N, -1
+    R_rel = jnp.stack([jnp.asarray(g.R_rel) for g in graphs + graphs[:2]])
+    dropped = []
+    for g, k in ((graphs[0], N + 3), (graphs[1], N + 5), (graphs[2], N + 4)):
+        weights = np.ones(len(g.edges))
+        weights[k] = 0.0
+        dropped.append(averaging.average_rotations(g.edges, g.R_rel, N, weights=weights))
 
     def solve(edges, R_rel):
         return averaging.average_rotations(edges, R_rel, N, options=options)
 
-    batched = jax.jit(jax.vmap(solve))(edges, R_rel)
-    jitted = jax.jit(solve)(edges[1], R_rel[1])
-    for k, sol in enumerate(single):
+    batched = jax.jit(jax.vmap(solve))(jnp.asarray(np.stack(edges)), R_rel)
+    jitted = jax.jit(solve)(jnp.asarray(edges[1]), R_rel[1])
+    for k, sol in enumerate(single + dropped[:2]):
         np.testing.assert_allclose(np.asarray(batched.R[k]), np.asarray(sol.R), atol=1e-9)
         assert int(batched.iterations[k]) == int(sol.iterations)
     np.testing.assert_allclose(np.asarray(jitted.R), np.asarray(single[1].R), atol=1e-9)
+    invalid = np.asarray(batched.result == averaging.RESULTS.invalid_edge)
+    assert invalid.tolist() == [False] * 3 + [True] * 2
+    assert np.asarray(batched.success).tolist() == [True] * 3 + [False] * 2
+    wrapping = graphs[2].edges.astype(np.int64)
+    wrapping[N + 4, 1] = 2**33
+    sol = jax.jit(solve)(jnp.asarray(wrapping), R_rel[2])
+    assert sol.result == averaging.RESULTS.invalid_edge
+    np.testing.assert_allclose(np.asarray(sol.R), np.asarray(dropped[2].R), atol=1e-9)
 
 
 def test_repeated_eager_calls_compile_nothing():
@@ -248,7 +266,7 @@ def test_repeated_eager_calls_compile_nothing():
 
     compiles = []
 
-    def listener(event, duration, **kwargs):
+    def listener(event: str, duration_secs: float, **kwargs: str | int) -> None:
         if event == "/jax/core/compile/backend_compile_duration":
             compiles.append(event)
 
@@ -298,6 +316,71 @@ def test_nonfinite_measurements_are_left_out_and_reported():
     assert np.isfinite(float(sol.cost))
 
 
+def test_unusable_weights_and_measurements_are_left_out_and_reported():
+    """NaN or Inf weights (``nonfinite``), a negative weight or a measurement far from any
+    rotation (``invalid_edge``) leave their edge out and the rest solved; a measurement
+    off by rounding is projected and used."""
+    data = averaging.synthetic_graph(N, degree=DEGREE, noise_deg=0.0, seed=11)
+    k = N + 3  # not a chain edge
+    flip = np.diag([1.0, 1.0, -1.0])
+    rounded = data.R_rel[k] + 1e-7 * np.random.default_rng(3).normal(size=(3, 3))
+    cases = [
+        ("weights", np.nan, averaging.RESULTS.nonfinite),
+        ("weights", np.inf, averaging.RESULTS.nonfinite),
+        ("weights", -1.0, averaging.RESULTS.invalid_edge),
+        ("R_rel", 2 * np.eye(3), averaging.RESULTS.invalid_edge),
+        ("R_rel", data.R_rel[k] @ flip, averaging.RESULTS.invalid_edge),
+        ("R_rel", rounded, averaging.RESULTS.successful),
+    ]
+    for what, value, expected in cases:
+        weights, R_rel = np.ones(len(data.edges)), data.R_rel.copy()
+        (weights if what == "weights" else R_rel)[k] = value
+        sol = averaging.average_rotations(data.edges, R_rel, N, weights=weights)
+        assert sol.result == expected, (what, value)
+        assert np.all(np.isfinite(np.asarray(sol.R))) and np.isfinite(float(sol.cost))
+        error = _gauge_free_error(sol.R, data.R_true).max()
+        assert error < (1e-6 if expected == averaging.RESULTS.successful else 1e-9), error
+        if expected != averaging.RESULTS.successful:
+            assert float(sol.weights[k]) == 0.0
+
+
+def test_start_that_is_not_rotations_is_projected_and_reported():
+    data = averaging.synthetic_graph(N, degree=DEGREE, noise_deg=0.0, seed=11)
+    options = averaging.AveragingOptions(loss=None)
+    R_true = np.swapaxes(data.R_true[0], -1, -2) @ data.R_true
+    noise = 1e-7 * np.random.default_rng(4).normal(size=R_true.shape)
+    nan = R_true.copy()
+    nan[3, 0, 0] = np.nan
+    cases = [
+        (2 * R_true, averaging.RESULTS.invalid_start),
+        (R_true @ np.diag([1.0, -1.0, 1.0]), None),
+        (R_true + noise, averaging.RESULTS.successful),
+        (nan, averaging.RESULTS.nonfinite),
+    ]
+    for R_init, expected in cases:
+        sol = averaging.average_rotations(data.edges, data.R_rel, N, R_init=R_init, options=options)
+        if expected is None:  # a reflection of every node
+            assert sol.result == averaging.RESULTS.invalid_start
+            continue
+        assert sol.result == expected
+        if expected != averaging.RESULTS.nonfinite:
+            R = np.asarray(sol.R)
+            np.testing.assert_allclose(
+                np.swapaxes(R, -1, -2) @ R, np.broadcast_to(np.eye(3), R.shape), atol=1e-12
+            )
+            assert _gauge_free_error(R, data.R_true).max() < 1e-9
+
+
+def test_graph_without_edges_is_isolated_nodes():
+    options = averaging.AveragingOptions(loss=None, refine=False)
+    sol = averaging.average_rotations(
+        np.zeros((0, 2), int), np.zeros((0, 3, 3)), 3, options=options
+    )
+    assert sol.result == averaging.RESULTS.disconnected
+    np.testing.assert_array_equal(np.asarray(sol.R), np.broadcast_to(np.eye(3), (3, 3, 3)))
+    assert sol.weights.shape == sol.outliers.shape == (0,)
+
+
 def test_self_loops_and_duplicate_edges_are_harmless():
     data = averaging.synthetic_graph(N, degree=DEGREE, noise_deg=0.0, seed=12)
     edges = np.concatenate([data.edges, [[3, 3]], data.edges[:5]])
@@ -319,30 +402,36 @@ RING = np.array([[0, 1], [1, 2], [2, 3], [3, 0]])
         (dict(edges=RING.astype(float)),
          r"expected integer edges of shape \(4, 2\), got float64"),
         (dict(edges=np.where(RING == 3, 4, RING)),
-         r"edge indices must be in \[0, num_nodes\) = \[0, 4\), got indices from 0 to 4"),
+         r"edges must hold node indices in \[0, num_nodes\) = \[0, 4\), "
+         r"got edges\[2, 1\] = 4 \(2 out of range\)"),
         (dict(edges=np.where(RING == 3, -1, RING)),
-         r"edge indices must be in \[0, num_nodes\) = \[0, 4\), got indices from -1 to 2"),
+         r"edges must hold node indices in \[0, num_nodes\) = \[0, 4\), got edges\[2, 1\] = -1"),
+        (dict(edges=np.where(RING == 3, 2**32 + 1, RING)),  # 1 after a cast to int32
+         r"edges must hold node indices .*, got edges\[2, 1\] = 4294967297"),
+        (dict(num_nodes=0), r"expected num_nodes >= 1, got 0"),
+        (dict(num_nodes=4.0), r"expected num_nodes a Python int, got 4.0"),
         (dict(weights=np.ones(3)), r"expected weights of shape \(4,\), got shape \(3,\)"),
         (dict(R_init=np.zeros((3, 3, 3))),
          r"expected R_init of shape \(4, 3, 3\), got shape \(3, 3, 3\)"),
     ],
-    ids=["R_rel", "edges shape", "edges dtype", "high", "negative", "weights", "R_init"],
+    ids=["R_rel", "edges shape", "edges dtype", "high", "negative", "wrapping", "no nodes",
+         "float nodes", "weights", "R_init"],
 )  # fmt: skip
 def test_input_errors_name_function_and_argument(kwargs, message):
-    args = dict(edges=RING, R_rel=np.tile(np.eye(3), (4, 1, 1)))
+    args: dict[str, Any] = dict(edges=RING, R_rel=np.tile(np.eye(3), (4, 1, 1)))
     args.update(kwargs)
-    edges, R_rel = args.pop("edges"), args.pop("R_rel")
+    edges, R_rel, num_nodes = args.pop("edges"), args.pop("R_rel"), args.pop("num_nodes", 4)
     with pytest.raises(ValueError, match="average_rotations: " + message):
-        averaging.average_rotations(edges, R_rel, 4, **args)
+        averaging.average_rotations(edges, R_rel, num_nodes, **args)
 
 
 def test_unknown_options_are_clear_errors():
     with pytest.raises(ValueError, match="AveragingOptions: unknown loss 'tukey'"):
-        averaging.AveragingOptions(loss="tukey")
+        averaging.AveragingOptions(loss="tukey")  # pyright: ignore[reportArgumentType]
     with pytest.raises(ValueError, match="AveragingOptions: unknown cost 'l2'"):
-        averaging.AveragingOptions(cost="l2")
+        averaging.AveragingOptions(cost="l2")  # pyright: ignore[reportArgumentType]
     with pytest.raises(ValueError, match="AveragingOptions: unknown linear_solver 'qr'"):
-        averaging.AveragingOptions(linear_solver="qr")
+        averaging.AveragingOptions(linear_solver="qr")  # pyright: ignore[reportArgumentType]
 
 
 def test_evaluate_aligns_with_robust_median():
@@ -403,6 +492,7 @@ def test_load_g2o(tmp_path):
     expected = Rotation.from_quat([[0.1, 0.2, 0.3, 0.927362], [0, 0, 0.7071068, 0.7071068]])
     np.testing.assert_allclose(g.R_rel, expected.as_matrix(), atol=1e-6)
     np.testing.assert_allclose(g.t_rel, [[1, 0, 0], [1, 0, 0]])
+    assert g.R_nodes is not None
     np.testing.assert_allclose(
         g.R_nodes[2], Rotation.from_quat([-0.5, 0.5, 0.5, 0.5]).as_matrix(), atol=1e-12
     )
@@ -426,19 +516,24 @@ def test_load_edge3_convention(tmp_path):
 @pytest.mark.parametrize(
     "bad, message",
     [
-        ("EDGE3 0 1 0.1 0.2 0.3 0.1 0.2\n", r":3: EDGE3 needs 8 fields, got 7"),
+        ("EDGE3 0 1 0.1 0.2 0.3 0.1 0.2\n",
+         r":3: EDGE3 needs 8 fields \(i j x y z roll pitch yaw\), got 7"),
         ("EDGE_SE3:QUAT 0 1 1 0 0 0 0 x 1\n",
-         r":3: EDGE_SE3:QUAT has a field that is not a number"),
+         r":3: EDGE_SE3:QUAT field 8 \(qz\) is not a number: 'x'"),
         ("EDGE_SE2 0 1 1 0 0\n", r":3: unknown tag 'EDGE_SE2'"),
-        ("EDGE3 0 1.5 0 0 0 0 0 0\n", r":3: EDGE3 has a field that is not a number"),
-        ("EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 0\n", r":3: EDGE_SE3:QUAT has a quaternion of norm 0"),
+        ("EDGE3 0 1.5 0 0 0 0 0 0\n", r":3: EDGE3 field 2 \(j\) is not an integer node id: '1.5'"),
+        ("EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 0\n",
+         r":3: EDGE_SE3:QUAT fields 6 to 9 \(qx qy qz qw\) are a quaternion of norm 0,"),
         ("VERTEX_SE3:QUAT 2 0 0 0 0 0 0 1e-200\n",
-         r":3: VERTEX_SE3:QUAT has a quaternion of norm 1e-200"),
+         r":3: VERTEX_SE3:QUAT fields 5 to 8 \(qx qy qz qw\) are a quaternion of norm 1e-200"),
         ("EDGE3 0 99999999999999999999 0 0 0 0 0 0\n",
-         r":3: EDGE3 has a node id outside \[0, 2\^62\)"),
-        ("EDGE3 0 1 0 0 0 nan 0 0\n", r":3: EDGE3 has a non-finite value"),
+         r":3: EDGE3 field 2 \(j\) is a node id outside \[0, 2\^62\): 99999999999999999999"),
+        ("EDGE3 -1 1 0 0 0 0 0 0\n", r":3: EDGE3 field 1 \(i\) is a node id outside"),
+        ("EDGE3 0 1 0 0 0 nan 0 0\n", r":3: EDGE3 field 6 \(roll\) is not finite: 'nan'"),
+        ("VERTEX_SE3:QUAT 2 0 0 0 0 0 0 inf\n", r":3: VERTEX_SE3:QUAT field 8 \(qw\) is not"),
     ],
-    ids=["short", "not a number", "tag", "id", "zero quat", "tiny quat", "huge id", "nan"],
+    ids=["short", "not a number", "tag", "id", "zero quat", "tiny quat", "huge id", "negative id",
+         "nan", "inf"],
 )  # fmt: skip
 def test_loader_errors_name_the_line(tmp_path, bad, message):
     path = tmp_path / "bad.txt"
@@ -449,8 +544,8 @@ def test_loader_errors_name_the_line(tmp_path, bad, message):
 
 def test_loader_rejects_invalid_utf8_and_files_without_edges(tmp_path):
     path = tmp_path / "binary.g2o"
-    path.write_bytes(b"EDGE3 0 1 0 0 0 0 0 0\n\xff\xfe\n")
-    with pytest.raises(ValueError, match=r"binary.g2o:2: not UTF-8 text"):
+    path.write_bytes(b"EDGE3 0 1 0 0 0 0 0 0\nEDGE3 0 2 \xff\xfe\n")
+    with pytest.raises(ValueError, match=r"binary.g2o:2: not UTF-8 text \(.* at byte 11 of"):
         averaging.load_pose_graph(path)
     path = tmp_path / "empty.g2o"
     path.write_text("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\n")
@@ -512,7 +607,9 @@ SHARDED = textwrap.dedent(
 def test_sharded_solve_matches_single_device(tmp_path):
     data = averaging.synthetic_graph(N, degree=DEGREE, noise_deg=3.0, outlier_fraction=0.1, seed=10)
     assert len(data.edges) % 4 != 0  # the sharded solve pads the edge arrays
-    kw = dict(loss="cauchy", l1_iterations=0, max_iterations=3, tol=0.0, linear_solver="cg")
+    kw: dict[str, Any] = dict(
+        loss="cauchy", l1_iterations=0, max_iterations=3, tol=0.0, linear_solver="cg"
+    )
     sol = averaging.average_rotations(
         data.edges, data.R_rel, N, options=averaging.AveragingOptions(**kw)
     )
@@ -635,7 +732,8 @@ def test_conjugate_gradients_take_long_steps_in_float32():
     ground[0] = 1.0
     b = rng.normal(size=(n, 3))
     b -= b.mean(axis=0)
-    direct, _, _ = solve_laplacian(*map(jnp.asarray, (g.edges, w, ground, b)), "direct", 0.0, 0)
+    e64, w64, ground64, b64 = (jnp.asarray(x) for x in (g.edges, w, ground, b))
+    direct, _, _ = solve_laplacian(e64, w64, ground64, b64, "direct", 0.0, 0)
     edges, w32, ground32, b32 = (jnp.asarray(x, np.float32) for x in (g.edges, w, ground, b))
     edges = edges.astype(jnp.int32)
     degree = np.asarray(laplacian_dense(edges, w32, ground32, n)).diagonal()

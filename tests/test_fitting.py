@@ -265,8 +265,10 @@ def test_fit_vmap_and_jit_agree_with_the_batched_call(dtype):
          r"fit_camera_pose: expected uv of shape \(\.\.\., n, 2\), got shape \(5, 3\)"),
         (lambda: fitting.fit_camera_pose(np.zeros((5, 3)), np.zeros((6, 2))),
          r"fit_camera_pose: X and uv must have the same number of points"),
-        (lambda: fitting.FitOptions(loss="tukey"), r"FitOptions: unknown loss 'tukey'"),
-        (lambda: fitting.FitOptions(solver="newton"), r"FitOptions: unknown solver 'newton'"),
+        (lambda: fitting.FitOptions(loss="tukey"),  # pyright: ignore[reportArgumentType]
+         r"FitOptions: unknown loss 'tukey'"),
+        (lambda: fitting.FitOptions(solver="newton"),  # pyright: ignore[reportArgumentType]
+         r"FitOptions: unknown solver 'newton'"),
     ],
     ids=["P", "count", "R0", "weights", "batch", "complex", "uv", "uv count", "loss", "solver"],
 )  # fmt: skip
@@ -275,15 +277,68 @@ def test_input_errors_name_function_argument_and_shape(call, message):
         call()
 
 
-@pytest.mark.parametrize("n_points", [0, 1, 2])
-def test_too_few_points_are_underdetermined(n_points):
-    """The rotation is not determined by fewer than 3 points: never a success."""
-    rng = np.random.default_rng(17)
-    P = rng.normal(size=(5, 3))
-    weights = (np.arange(5) < n_points).astype(float)
-    fit = fitting.fit_rigid(P, P @ so3.rz(1.0).T, weights=weights)
-    assert fit.result == fitting.RESULTS.underdetermined
-    assert not bool(fit.success)
+def _is_rotation64(R) -> np.ndarray:
+    tol = 1e-5 if R.dtype == np.float32 else 1e-12
+    R = np.asarray(R, np.float64)
+    gram = np.einsum("...ji,...jk->...ik", R, R)
+    orthonormal = np.abs(gram - np.eye(3)).max((-1, -2)) < tol
+    return orthonormal & (np.abs(np.linalg.det(R) - 1) < tol)
+
+
+def test_degenerate_data_and_starts_that_are_not_rotations_never_succeed():
+    """Too few points (0, 1, 2 of positive weight), collinear or coincident points do not
+    determine the rotation: ``underdetermined``. A start that is not a rotation (2 I, a
+    reflection, 0) is projected and reported; one off by rounding is not. Every R returned
+    is a rotation. (The shapes are those of the tests above: no new compilation.)"""
+    d = _rigid_data(0.0)
+    P, Q = d.P.copy(), d.Q.copy()
+    R0 = fitting.rotate_about_axis(np.random.default_rng(19), d.R, 90.0)
+    weights = np.ones(P.shape[:2])
+    weights[0], weights[1, 1:], weights[2, 2:], weights[3, 3:] = 0.0, 0.0, 0.0, 0.0
+    line = np.outer(np.linspace(-2, 3, 30), [1.0, 2.0, -1.0])
+    P[4], P[5] = line, np.broadcast_to([0.3, -1.0, 2.0], (30, 3))  # collinear, coincident
+    Q[4:6] = np.einsum("bij,bnj->bni", d.R[4:6], P[4:6]) + d.t[4:6, None]
+    flip = np.diag([1.0, 1.0, -1.0])
+    R0[6], R0[7], R0[8] = 2 * d.R[6], d.R[7] @ flip, 0.0
+    R0[9] = d.R[9] + 1e-7 * np.random.default_rng(20).normal(size=(3, 3))
+    fit = fitting.fit_rigid(P, Q, R0, weights=weights)
+    under = np.asarray(fit.result == fitting.RESULTS.underdetermined)
+    invalid = np.asarray(fit.result == fitting.RESULTS.invalid_start)
+    ok = np.asarray(fit.success)
+    assert under.tolist() == [True] * 3 + [False] + [True] * 2 + [False] * 26
+    assert invalid.tolist() == [False] * 6 + [True] * 3 + [False] * 23
+    assert ok.tolist() == [False] * 3 + [True] + [False] * 5 + [True] * 23
+    assert _is_rotation64(fit.R).all()
+    # Three points determine it; the projected starts still reach the Kabsch optimum.
+    fitted = [3, *range(6, 32)]
+    R_ref = np.stack([kabsch(P[b][weights[b] > 0], Q[b][weights[b] > 0]) for b in fitted])
+    assert degrees(np.asarray(fit.R)[fitted], R_ref).max() < 1e-9
+    # float32, unweighted (the shapes of the float32 test above).
+    P32, Q32, R32 = (np.asarray(a[4:], np.float32) for a in (P, Q, R0))
+    fit = fitting.fit_rigid(np.concatenate([P32, P32[-4:]]), np.concatenate([Q32, Q32[-4:]]),
+                            np.concatenate([R32, R32[-4:]]))  # fmt: skip
+    assert fit.R.dtype == np.float32
+    assert np.asarray(fit.result == fitting.RESULTS.underdetermined)[:2].all()
+    assert np.asarray(fit.result == fitting.RESULTS.invalid_start)[2:5].all()
+    assert np.asarray(fit.success).tolist() == [False] * 5 + [True] * 27
+    assert _is_rotation64(fit.R).all()
+    assert degrees(fit.R[2:28], R_ref[1:]).max() < 1e-4
+
+
+def test_no_points_at_all_is_underdetermined_not_a_crash(dtype):
+    """n = 0: nothing to solve (no compilation of the solver); the start, projected."""
+    R0 = np.asarray(2 * so3.rz(0.3), dtype)
+    for fit in (
+        fitting.fit_rigid(np.zeros((2, 0, 3), dtype), np.zeros((2, 0, 3), dtype), R0),
+        jax.jit(fitting.fit_rigid)(np.zeros((0, 3), dtype), np.zeros((0, 3), dtype)),
+        fitting.fit_camera_pose(np.zeros((0, 3), dtype), np.zeros((0, 2), dtype), R0=R0),
+        fitting.fit_camera_pose(np.zeros((3, 0, 3), dtype), np.zeros((3, 0, 2), dtype)),
+    ):
+        assert fit.R.dtype == dtype and fit.t.dtype == dtype and fit.cost.dtype == dtype
+        assert np.all(np.asarray(fit.result == fitting.RESULTS.underdetermined))
+        assert _is_rotation64(fit.R).all() and np.all(np.asarray(fit.t) == 0)
+        assert fit.R.shape[:-2] == fit.t.shape[:-1] == fit.steps.shape == fit.cost.shape
+    np.testing.assert_allclose(np.asarray(fit.R), np.broadcast_to(np.eye(3), (3, 3, 3)))
 
 
 def test_collinear_points_are_underdetermined_and_elongated_ones_are_not(dtype):
@@ -297,12 +352,6 @@ def test_collinear_points_are_underdetermined_and_elongated_ones_are_not(dtype):
     fit = fitting.fit_rigid(cloud.astype(dtype), (cloud @ np.asarray(R).T).astype(dtype))
     assert bool(fit.success)
     assert degrees(fit.R, R) < (1e-9 if dtype == np.float64 else 1e-3)
-
-
-def test_start_that_is_not_a_rotation_is_reported():
-    d = _rigid_data(0.0)
-    fit = fitting.fit_rigid(d.P[0], d.Q[0], 2 * np.eye(3))
-    assert fit.result == fitting.RESULTS.invalid_start
 
 
 def test_nan_data_is_nonfinite_and_does_not_leak():
@@ -328,7 +377,7 @@ def test_repeated_eager_calls_compile_nothing():
 
     compiles = []
 
-    def listener(event, duration, **kwargs):
+    def listener(event: str, duration_secs: float, **kwargs: str | int) -> None:
         if event == "/jax/core/compile/backend_compile_duration":
             compiles.append(event)
 
@@ -466,11 +515,28 @@ def test_fit_camera_pose_hopeless_start_is_reported():
     assert not np.any(ok & wrong)
 
 
-@pytest.mark.parametrize("n_points", [2, 3])
-def test_pnp_with_too_few_points_is_underdetermined(n_points):
-    d = _pnp_data()
-    fit = fitting.fit_camera_pose(d.X[0, :n_points], d.uv[0, :n_points], fitting.pinhole, K)
-    assert fit.result == fitting.RESULTS.underdetermined
+def test_pnp_degenerate_data_and_bad_starts_never_succeed():
+    """Fewer than 4 points of positive weight (0 to 3: P3P has up to four poses) or
+    collinear world points: ``underdetermined``; a start that is not a rotation is
+    projected and reported. Noise-free, so the determined problems recover the truth."""
+    d = fitting.synthetic_pnp_problems(np.random.default_rng(25), 9, 12, 0.0, tuple(K))
+    X, uv = d.X.copy(), d.uv.copy()
+    R0, t0 = fitting.start_about_centroid(np.random.default_rng(26), d.X, d.R, d.t, 20.0)
+    weights = np.arange(12)[None, :] < np.array([0, 1, 2, 3, 4, 12, 12, 12, 12])[:, None]
+    # Problem 5: world points on a line in front of the camera.
+    cam = np.linspace(-0.8, 0.8, 12)[:, None] * [1.0, 0.5, 0.0] + [0.0, 0.0, 5.0]
+    X[5] = (cam - d.t[5]) @ d.R[5]
+    uv[5] = cam[:, :2] / cam[:, 2:] * K[:2] + K[2:]
+    R0[6], R0[7] = 2 * R0[6], R0[7] @ np.diag([1.0, 1.0, -1.0])
+    fit = fitting.fit_camera_pose(X, uv, fitting.pinhole, K, R0, t0, weights=weights.astype(float))
+    under = np.asarray(fit.result == fitting.RESULTS.underdetermined)
+    invalid = np.asarray(fit.result == fitting.RESULTS.invalid_start)
+    assert under.tolist() == [True] * 4 + [False, True] + [False] * 3
+    assert invalid.tolist() == [False] * 6 + [True, True, False]
+    ok = np.asarray(fit.success)
+    assert ok.tolist() == [False] * 4 + [True, False, False, False, True]
+    assert _is_rotation64(fit.R).all()
+    assert degrees(fit.R[ok], d.R[ok]).max() < 1e-8
 
 
 def test_bal_cameras_recovered():

@@ -11,7 +11,20 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+import so3jax as so3
+
 Trailing = Sequence[int | str]
+
+# How far (max |R^T R - I|, |det R - 1|) a given rotation may be from SO(3) and still count
+# as one written with rounding (float32 values cast to float64 are 1e-7 off): as the
+# loaders' tolerance on quaternion norms.
+ROTATION_ATOL = 1e-3
+
+
+def as_rotation(R: Array) -> tuple[Array, Array]:
+    """(whether R is a rotation to within ROTATION_ATOL, the nearest rotation to R), per
+    matrix: the solvers work on the projection, so that their iterates stay rotations."""
+    return so3.is_rotation(R, atol=ROTATION_ATOL), so3.project(R)
 
 
 def _describe(trailing: Trailing) -> str:

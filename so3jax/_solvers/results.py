@@ -26,7 +26,14 @@ class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "The fitted pose puts points of positive weight behind the camera: the "
         "reprojection error is explained by a mirrored scene (cheirality failure)."
     )
-    invalid_start = "The initial rotation is not a rotation matrix (R^T R != I or det != 1)."
+    invalid_start = (
+        "The initial rotation is not a rotation matrix (R^T R != I or det != 1, to 1e-3): "
+        "the solve started from the nearest rotation instead."
+    )
+    invalid_edge = (
+        "An edge joins a node index outside [0, num_nodes), has a negative weight or a "
+        "measurement far from any rotation: it was left out."
+    )
     disconnected = (
         "The view graph is not connected: the relative rotations do not fix the "
         "rotations of one component with respect to another."

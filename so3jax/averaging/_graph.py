@@ -307,45 +307,59 @@ def ypr_to_matrix(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.nd
     return np.asarray(R)
 
 
-# tag: (number of fields after the tag, kind)
+# tag: (names of the fields after the tag, kind); further fields (information) are ignored.
 _FORMATS = {
-    "VERTEX_SE3:QUAT": (8, "vertex_quat"),
-    "EDGE_SE3:QUAT": (9, "edge_quat"),
-    "VERTEX3": (7, "vertex_ypr"),
-    "EDGE3": (8, "edge_ypr"),
+    "VERTEX_SE3:QUAT": (("id", "x", "y", "z", "qx", "qy", "qz", "qw"), "vertex_quat"),
+    "EDGE_SE3:QUAT": (("i", "j", "x", "y", "z", "qx", "qy", "qz", "qw"), "edge_quat"),
+    "VERTEX3": (("id", "x", "y", "z", "roll", "pitch", "yaw"), "vertex_ypr"),
+    "EDGE3": (("i", "j", "x", "y", "z", "roll", "pitch", "yaw"), "edge_ypr"),
 }
 _IGNORED = {"FIX"}
 # A quaternion whose norm is this far from 1 is not a rotation written with rounding.
 _QUAT_NORM_TOLERANCE = 1e-3
+# Node ids are kept as int64.
+_MAX_ID = 2**62
 
 
 def _parse_line(where: str, fields: list[str], line: str) -> tuple[str, list[int], np.ndarray]:
     tag = fields[0]
     if tag not in _FORMATS:
         raise ValueError(f"{where}: unknown tag {tag!r} (expected one of {', '.join(_FORMATS)})")
-    count, kind = _FORMATS[tag]
+    names, kind = _FORMATS[tag]
+    count = len(names)
     if len(fields) - 1 < count:
         raise ValueError(
-            f"{where}: {tag} needs {count} fields, got {len(fields) - 1}: {line.strip()!r}"
+            f"{where}: {tag} needs {count} fields ({' '.join(names)}), got {len(fields) - 1}: "
+            f"{line.strip()!r}"
         )
     n_ids = 1 if kind.startswith("vertex") else 2
-    try:
-        ids = [int(s) for s in fields[1 : 1 + n_ids]]
-        vals = np.array([float(s) for s in fields[1 + n_ids : 1 + count]])
-    except ValueError as err:
-        raise ValueError(f"{where}: {tag} has a field that is not a number ({err})") from None
-    if any(not (0 <= k < 2**62) for k in ids):
-        raise ValueError(f"{where}: {tag} has a node id outside [0, 2^62): {ids}")
-    if not np.all(np.isfinite(vals)):
-        raise ValueError(f"{where}: {tag} has a non-finite value")
+    ids: list[int] = []
+    vals = np.empty(count - n_ids)
+    for k, (name, text) in enumerate(zip(names, fields[1 : 1 + count], strict=True)):
+        field = f"{tag} field {k + 1} ({name})"
+        if k < n_ids:
+            try:
+                ids.append(int(text))
+            except ValueError:
+                raise ValueError(f"{where}: {field} is not an integer node id: {text!r}") from None
+            if not 0 <= ids[-1] < _MAX_ID:
+                raise ValueError(f"{where}: {field} is a node id outside [0, 2^62): {text}")
+            continue
+        try:
+            vals[k - n_ids] = float(text)
+        except ValueError:
+            raise ValueError(f"{where}: {field} is not a number: {text!r}") from None
+        if not np.isfinite(vals[k - n_ids]):
+            raise ValueError(f"{where}: {field} is not finite: {text!r}")
     if kind.endswith("quat"):
         q = vals[3:7]
         top = np.max(np.abs(q))
         norm = top * np.linalg.norm(q / top) if top > 0 else 0.0  # no underflow
         if abs(norm - 1) > _QUAT_NORM_TOLERANCE:
             raise ValueError(
-                f"{where}: {tag} has a quaternion of norm {norm:.3g}, not a rotation "
-                f"(expected 1 to within {_QUAT_NORM_TOLERANCE})"
+                f"{where}: {tag} fields {n_ids + 4} to {n_ids + 7} (qx qy qz qw) are a "
+                f"quaternion of norm {norm:.3g}, not a rotation (expected 1 to within "
+                f"{_QUAT_NORM_TOLERANCE})"
             )
     return kind, ids, vals
 
@@ -365,10 +379,12 @@ def load_pose_graph(path: str | os.PathLike) -> PoseGraph:
     indices 0..n-1 in increasing id order.
 
     Raises:
-        ValueError naming the file and line: an unknown tag, a short line, a field that
-        is not a number, a non-finite value, a node id outside [0, 2^62), a
-        quaternion whose norm is not 1 (to 1e-3), text that is not UTF-8; or a file
-        without edges.
+        ValueError: naming the file, the line and the field (by number and name):
+            an unknown tag, a short line, a field that is not a number (an id that
+            is not an integer), a non-finite value, a node id outside [0, 2^62), a
+            quaternion whose norm is not 1 (to 1e-3: a zero or denormal one
+            included), text that is not UTF-8 (with the byte); or a file without
+            edges.
 
     Examples:
         >>> import os, tempfile
@@ -386,7 +402,10 @@ def load_pose_graph(path: str | os.PathLike) -> PoseGraph:
         try:
             line = raw.decode("utf-8")
         except UnicodeDecodeError as err:
-            raise ValueError(f"{path}:{lineno}: not UTF-8 text ({err.reason})") from None
+            raise ValueError(
+                f"{path}:{lineno}: not UTF-8 text ({err.reason} at byte {err.start + 1} of "
+                "the line)"
+            ) from None
         fields = line.split()
         if not fields or fields[0].startswith("#") or fields[0] in _IGNORED:
             continue

@@ -23,10 +23,15 @@ on a clean graph the refit is least squares.
 2. Refinement: reweighted Gauss-Newton on the world-frame residuals (``_irls``), each
    step a weighted graph Laplacian solve, dense or by conjugate gradients.
 
-Gauge: the lowest-index node of every connected component is held at the identity. A
-graph of several components is solved component by component and reported as
-``disconnected``. Edges with a non-finite measurement are left out (weight 0) and the
-result is ``nonfinite``.
+Gauge: the lowest-index node of every connected component (of the edges of positive
+weight) is held at the identity. A graph of several components is solved component by
+component and reported as ``disconnected``; an isolated node is a component of its own,
+left at the identity. Edges that cannot be used are left out (weight 0) and reported:
+a NaN or Inf in the measurement or the weight (``nonfinite``); a node index outside
+[0, num_nodes) (possible only where the indices are traced: concrete ones raise), a
+negative weight, or a measurement more than 1e-3 from any rotation (``invalid_edge``).
+The rest of the graph is solved all the same. Measurements closer to a rotation than
+that, and ``R_init``, are projected to the nearest rotation (``so3jax.project``).
 
 References:
     Martinec and Pajdla, "Robust rotation and translation estimation in multiview
@@ -50,11 +55,12 @@ from jax.typing import ArrayLike
 
 import so3jax as so3
 
-from .._solvers.checks import check_trailing
+from .._solvers.checks import as_rotation
 from .._solvers.results import RESULTS
 from .._solvers.robust import LossKind, check_loss
 from ._cycles import cemp_scores, sampled_triangles
 from ._graph import component_labels
+from ._inputs import prepare_inputs
 from ._irls import (
     OUTLIER_SIGMAS,
     Schedule,
@@ -148,8 +154,14 @@ class RotationAveraging(eqx.Module):
         R_init: the initialisation (or the given ``R_init``), (n, 3, 3).
         result: a ``RESULTS`` item: ``successful``; ``nonlinear_max_steps_reached`` (no
             convergence within ``max_iterations``, or a linear solve hit its cap);
-            ``disconnected`` (several components, each solved in its own gauge);
-            ``nonfinite`` (non-finite measurements, left out).
+            ``disconnected`` (several components, isolated nodes included, each solved
+            in its own gauge: its lowest-index node at the identity); ``invalid_start``
+            (``R_init`` more than 1e-3 from rotations: the solve started from their
+            projection); ``invalid_edge`` (an index out of range, a negative weight or
+            a measurement far from any rotation: such edges left out); ``nonfinite``
+            (NaN or Inf in a measurement or weight, left out, or in ``R_init``). Where
+            several apply, the later one in this list is reported. Never ``successful``
+            unless every edge was used and the graph is connected.
         iterations: refinement iterations taken.
         cost: final objective sum_k w_k rho(s_k) with the options' cost and loss (at the
             final scale).
@@ -226,9 +238,18 @@ def _average(edges, R_rel, weights, R_init, hierarchy, num_nodes: int, options: 
     cg_rtol = (1e-5 if single else 1e-10) if options.cg_rtol is None else options.cg_rtol
     eye = jnp.eye(3, dtype=dtype)
 
-    finite = jnp.all(jnp.isfinite(R_rel), axis=(-1, -2))
-    R_rel = jnp.where(finite[:, None, None], R_rel, jnp.broadcast_to(eye, R_rel.shape))
-    base = jnp.where(finite, weights, 0)
+    # Traced indices cannot be checked at trace time: an edge outside [0, n) would be
+    # gathered clamped (or wrapped, for -1) and scattered nowhere, so it is left out.
+    in_range = jnp.all((edges >= 0) & (edges < n), axis=-1)
+    edges = jnp.where(in_range[:, None], edges, 0)
+    finite = jnp.all(jnp.isfinite(R_rel), axis=(-1, -2)) & jnp.isfinite(weights)
+    # A measurement with rounding counts as the nearest rotation (the residuals' log is
+    # defined on rotations only); one far from any rotation is left out.
+    rotation, R_rel = as_rotation(R_rel)
+    valid = in_range & ~(weights < 0) & (rotation | ~finite)
+    keep = finite & valid
+    R_rel = jnp.where(keep[:, None, None], R_rel, jnp.broadcast_to(eye, R_rel.shape))
+    base = jnp.where(keep, weights, 0)
     active = base > 0
     labels = component_labels(jnp.where(active[:, None], edges, 0), n)
     anchors = labels == jnp.arange(n, dtype=labels.dtype)
@@ -236,6 +257,7 @@ def _average(edges, R_rel, weights, R_init, hierarchy, num_nodes: int, options: 
     # Grounding at the anchors (see _linear): any positive value gives the same step.
     ground = jnp.where(anchors, 1 + degree, 0).astype(dtype)
 
+    start_ok = start_finite = jnp.array(True)
     if R_init is None:
         prior = 1.0
         if options.loss is not None and options.cycle_weights:
@@ -247,6 +269,8 @@ def _average(edges, R_rel, weights, R_init, hierarchy, num_nodes: int, options: 
         R_start = jnp.where(anchors[:, None, None], jnp.broadcast_to(eye, X.shape), so3.project(X))
     else:
         init_ok, init_steps = jnp.array(True), jnp.array(0, jnp.int32)
+        rotation, R_init = as_rotation(R_init)
+        start_ok, start_finite = jnp.all(rotation), jnp.all(jnp.isfinite(R_init))
         R_start = _regauge(R_init, labels)
 
     method = _solver_choice(options, n)
@@ -281,7 +305,9 @@ def _average(edges, R_rel, weights, R_init, hierarchy, num_nodes: int, options: 
     converged = converged & jnp.all(jnp.isfinite(R))
     result = RESULTS.where(converged, RESULTS.successful, RESULTS.nonlinear_max_steps_reached)
     result = RESULTS.where(jnp.sum(anchors) == 1, result, RESULTS.disconnected)
-    result = RESULTS.where(jnp.all(finite), result, RESULTS.nonfinite)
+    result = RESULTS.where(start_ok, result, RESULTS.invalid_start)
+    result = RESULTS.where(jnp.all(valid), result, RESULTS.invalid_edge)
+    result = RESULTS.where(jnp.all(finite) & start_finite, result, RESULTS.nonfinite)
     return RotationAveraging(
         R=R,
         R_init=_regauge(R_start, labels),
@@ -321,12 +347,20 @@ def average_rotations(
     options.
 
     Args:
-        edges: (m, 2) integer node indices (i, j) in [0, num_nodes).
+        edges: (m, 2) integer node indices (i, j) in [0, num_nodes); a concrete index
+            outside raises ``ValueError``, a traced one (under a user's ``jit`` or
+            ``vmap``) leaves its edge out (``invalid_edge``). A self-loop (i, i)
+            constrains nothing (its error does not depend on R_i) and only adds a
+            constant to the cost; a repeated edge is one more measurement of the same
+            pair (as if their weights added, for equal measurements). m = 0 is allowed:
+            every node is isolated.
         R_rel: (m, 3, 3) measured relative rotations; their dtype (float32 or float64)
             is the compute dtype.
-        num_nodes: n.
-        weights: (m,) non-negative edge weights (default 1); 0 leaves an edge out.
-        R_init: (n, 3, 3) start instead of the chordal initialisation.
+        num_nodes: n >= 1, a Python int.
+        weights: (m,) non-negative edge weights (default 1); 0 leaves an edge out, as
+            do a negative one (``invalid_edge``) and NaN or Inf (``nonfinite``).
+        R_init: (n, 3, 3) start instead of the chordal initialisation, projected to
+            rotations (``invalid_start`` if one is more than 1e-3 off).
         options: an ``AveragingOptions``.
         mesh: a 1-D ``jax.sharding.Mesh``: the edge arrays are padded with zero-weight
             edges and sharded over its devices (node arrays are replicated).
@@ -334,61 +368,34 @@ def average_rotations(
     Returns:
         A ``RotationAveraging`` record.
 
+    Raises:
+        ValueError: naming ``average_rotations``, the argument, the expected and
+            the received shape or value: a wrong shape or dtype of ``edges``,
+            ``R_rel``, ``weights`` or ``R_init``; an index of concrete ``edges``
+            outside [0, num_nodes) (the first one given with its position);
+            ``num_nodes`` < 1.
+
     Examples:
         >>> g = averaging.synthetic_graph(20, degree=6, noise_deg=0.0, seed=0)
         >>> sol = averaging.average_rotations(g.edges, g.R_rel, 20)
         >>> print(bool(sol.success), averaging.evaluate(sol.R, g.R_true).max_deg < 1e-3)
         True True
     """
-    name = "average_rotations"
-    R_rel = jnp.asarray(R_rel)
-    check_trailing(name, "R_rel", R_rel, (3, 3))
-    if R_rel.ndim != 3:
-        raise ValueError(f"{name}: expected R_rel of shape (m, 3, 3), got shape {R_rel.shape}")
-    if jnp.issubdtype(R_rel.dtype, jnp.complexfloating):
-        raise ValueError(f"{name}: expected real R_rel, got {R_rel.dtype}")
-    if not jnp.issubdtype(R_rel.dtype, jnp.floating) or R_rel.dtype.itemsize < 4:
-        R_rel = R_rel.astype(jnp.float32 if R_rel.dtype.itemsize < 4 else float)
-    dtype, m = R_rel.dtype, R_rel.shape[0]
-    edges = jnp.asarray(edges)
-    if edges.shape != (m, 2) or not jnp.issubdtype(edges.dtype, jnp.integer):
-        raise ValueError(
-            f"{name}: expected integer edges of shape ({m}, 2), got {edges.dtype} {edges.shape}"
-        )
-    edges = edges.astype(jnp.int32)  # one index dtype inside, with or without x64
-    try:  # a range check where the indices are known (not under a user's jit)
-        concrete = np.asarray(edges)
-    except jax.errors.TracerArrayConversionError:
-        concrete = None
-    if concrete is not None and m:
-        low, high = int(concrete.min()), int(concrete.max())
-        if low < 0 or high >= num_nodes:
-            raise ValueError(
-                f"{name}: edge indices must be in [0, num_nodes) = [0, {num_nodes}), "
-                f"got indices from {low} to {high}"
-            )
-    if weights is None:
-        weights = jnp.ones(m, dtype)
-    weights = jnp.asarray(weights)
-    if weights.shape != (m,):
-        raise ValueError(f"{name}: expected weights of shape ({m},), got shape {weights.shape}")
-    weights = weights.astype(dtype)
-    if R_init is not None:
-        R_init = jnp.asarray(R_init)
-        if R_init.shape != (num_nodes, 3, 3):
-            raise ValueError(
-                f"{name}: expected R_init of shape ({num_nodes}, 3, 3), got shape {R_init.shape}"
-            )
-        R_init = R_init.astype(dtype)
+    edges, R_rel, weights, R_init, concrete = prepare_inputs(
+        edges, R_rel, num_nodes, weights, R_init
+    )
+    m = R_rel.shape[0]
     if mesh is not None:
         edges, R_rel, weights = _pad_and_shard(edges, R_rel, weights, mesh)
+    elif m == 0:  # no measurement: one zero-weight self-loop keeps every array non-empty
+        edges, R_rel, weights = _pad(edges, R_rel, weights, 1)
     hierarchy = None
     if concrete is not None and _solver_choice(options, num_nodes) == "cg":
         # The multigrid set-up needs the edges on the host; traced edges (a user's jit)
         # get the diagonal preconditioner, which converges to the same answer.
         hierarchy = _hierarchy(np.asarray(edges), num_nodes)
     solution = _average(edges, R_rel, weights, R_init, hierarchy, num_nodes, options)
-    if mesh is not None:
+    if mesh is not None or m == 0:
         keep = (lambda s: s.weights, lambda s: s.outliers)
         solution = eqx.tree_at(lambda s: (s.weights, s.outliers), solution,
                                tuple(f(solution)[:m] for f in keep))  # fmt: skip
@@ -409,17 +416,23 @@ def _hierarchy(edges: np.ndarray, num_nodes: int):
     return _HIERARCHIES[key]
 
 
+def _pad(edges, R_rel, weights, pad: int):
+    """Append ``pad`` zero-weight self-loops at node 0 with R = I: residual 0, no
+    contribution."""
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=R_rel.dtype), (pad, 3, 3))
+    edges = jnp.concatenate([edges, jnp.zeros((pad, 2), edges.dtype)])
+    R_rel = jnp.concatenate([R_rel, eye])
+    weights = jnp.concatenate([weights, jnp.zeros((pad,), weights.dtype)])
+    return edges, R_rel, weights
+
+
 def _pad_and_shard(edges, R_rel, weights, mesh):
     """Pad the edge arrays to a multiple of the mesh size and shard them along axis 0."""
     from jax.sharding import NamedSharding, PartitionSpec
 
     size = mesh.devices.size
-    pad = (-edges.shape[0]) % size
+    pad = (-edges.shape[0]) % size or (size if edges.shape[0] == 0 else 0)
     if pad:
-        # Zero-weight self-loops at node 0 with R = I: residual 0, no contribution.
-        eye = jnp.broadcast_to(jnp.eye(3, dtype=R_rel.dtype), (pad, 3, 3))
-        edges = jnp.concatenate([edges, jnp.zeros((pad, 2), edges.dtype)])
-        R_rel = jnp.concatenate([R_rel, eye])
-        weights = jnp.concatenate([weights, jnp.zeros((pad,), weights.dtype)])
+        edges, R_rel, weights = _pad(edges, R_rel, weights, pad)
     sharding = NamedSharding(mesh, PartitionSpec(mesh.axis_names[0]))
     return tuple(jax.device_put(x, sharding) for x in (edges, R_rel, weights))

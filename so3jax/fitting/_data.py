@@ -154,8 +154,8 @@ def load_bal(path: str | os.PathLike) -> BALProblem:
     f, k1, k2), then 3 per point.
 
     Raises:
-        ValueError naming the file: a malformed header, a value that is not a number,
-        too few values, or an index out of range.
+        ValueError: naming the file: a malformed header, a value that is not a
+            number, too few values, or an index out of range.
 
     Examples:
         >>> import os, tempfile

@@ -10,6 +10,7 @@ shapes, dtypes and options, eager or not, reuses the compiled solver.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any, Literal
 
@@ -22,7 +23,13 @@ from jax.typing import ArrayLike
 
 import so3jax as so3
 
-from .._solvers.checks import batch_shape, check_same_count, check_trailing, work_dtype
+from .._solvers.checks import (
+    as_rotation,
+    batch_shape,
+    check_same_count,
+    check_trailing,
+    work_dtype,
+)
 from .._solvers.results import RESULTS
 from .._solvers.robust import LossKind, RobustLoss, check_loss
 from ._lie import LieGaussNewton, LieLevenbergMarquardt
@@ -79,7 +86,8 @@ class PoseFit(eqx.Module):
         t: translations, shape (..., 3).
         result: per-problem outcome, a ``so3jax.fitting.RESULTS`` item: ``successful``,
             ``nonlinear_max_steps_reached``, ``nonfinite``, ``underdetermined`` (too few
-            points, or collinear ones), ``invalid_start`` (R0 is not a rotation) or
+            points, or collinear ones), ``invalid_start`` (R0 is not a rotation; the
+            solve started from its projection, and R is a rotation all the same) or
             ``behind_camera`` (``fit_camera_pose``: a cheirality failure).
         steps: iterations taken (residual evaluations).
         cost: final robust cost sum_i rho(w_i |r_i|^2).
@@ -124,9 +132,17 @@ def _collinear(X: Array, weights: Array) -> Array:
     _, vectors = jnp.linalg.eigh(C.T @ C)
     axis = vectors[:, -1]
     off_axis = C - (C @ axis)[:, None] * axis[None, :]
-    extent = jnp.max(jnp.abs(C))
-    width = jnp.max(jnp.abs(off_axis))
+    extent = jnp.max(jnp.abs(C), initial=0)
+    width = jnp.max(jnp.abs(off_axis), initial=0)
     return (count < 3) | (width <= 16 * jnp.finfo(X.dtype).eps * extent)
+
+
+def _start(R0: Array | None) -> tuple[Array, Array | None]:
+    """(whether R0 is a rotation, the nearest rotation to R0): the solve starts from the
+    projection, so that its iterates, retracted on the left, stay rotations."""
+    if R0 is None:
+        return jnp.array(True), None
+    return as_rotation(R0)
 
 
 def _outcome(
@@ -161,11 +177,12 @@ def _map_problems(one: Callable, arrays: list[tuple[Array | None, int]]) -> Pose
     core axes; None stays None): one ``jax.vmap`` over the flattened batch."""
     present = [(x, k) for x, k in arrays if x is not None]
     batch = jnp.broadcast_shapes(*(x.shape[: x.ndim - k] for x, k in present))
+    size = math.prod(batch)  # not -1: ambiguous when an axis is empty
     flat = [
         None
         if x is None
         else jnp.broadcast_to(x, batch + x.shape[x.ndim - k :]).reshape(
-            (-1,) + x.shape[x.ndim - k :]
+            (size,) + x.shape[x.ndim - k :]
         )
         for x, k in arrays
     ]
@@ -183,7 +200,7 @@ def _fit_rigid(P, Q, R0, t0, weights, options: FitOptions) -> PoseFit:
 
     def one(P, Q, R0, t0, weights):
         weights = jnp.ones(P.shape[0], dtype) if weights is None else weights
-        start_ok = jnp.array(True) if R0 is None else so3.is_rotation(R0)
+        start_ok, R0 = _start(R0)
         if R0 is None:  # the weighted least-squares optimum (Kabsch/Umeyama)
             _, R0, _ = so3.umeyama(Q, P, weights=weights, with_scale=False)
         if t0 is None:  # the optimal translation for R0
@@ -217,8 +234,22 @@ def _prepare_pose(name: str, dtype, n: int, R0, t0, weights):
     return R0, t0, weights
 
 
-def _check_batch(name: str, named: list[tuple[str, Array | None, int]]) -> None:
-    batch_shape(name, [(a, x, k) for a, x, k in named if x is not None])
+def _check_batch(name: str, named: list[tuple[str, Array | None, int]]) -> tuple[int, ...]:
+    return batch_shape(name, [(a, x, k) for a, x, k in named if x is not None])
+
+
+def _without_points(batch: tuple[int, ...], R0, t0, dtype) -> PoseFit:
+    """n = 0: nothing to solve; the start (projected) or the identity, ``underdetermined``."""
+    R = so3.identity(dtype=dtype) if R0 is None else as_rotation(R0)[1]
+    t = jnp.zeros(3, dtype) if t0 is None else t0
+    result = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(v, batch), RESULTS.underdetermined)
+    return PoseFit(
+        jnp.broadcast_to(R, batch + (3, 3)),
+        jnp.broadcast_to(t, batch + (3,)),
+        result,
+        jnp.zeros(batch, int),
+        jnp.zeros(batch, dtype),
+    )
 
 
 def _cast(fit: PoseFit, dtype) -> PoseFit:
@@ -247,7 +278,10 @@ def fit_rigid(
     Args:
         P: source points, shape (..., n, 3).
         Q: target points, shape (..., n, 3): the same n (batch axes broadcast).
-        R0: initial rotation, shape (..., 3, 3); default: the weighted closed form.
+        R0: initial rotation, shape (..., 3, 3); default: the weighted closed form. A
+            matrix is replaced by the nearest rotation (``so3jax.project``); one more
+            than 1e-3 from a rotation (max abs(R^T R - I), abs(det R - 1)) makes the
+            problem ``invalid_start``.
         t0: initial translation, shape (..., 3); default: the optimal one for R0,
             mean_w(Q) - R0 mean_w(P).
         weights: per-point weights >= 0, shape (..., n): they multiply the squared
@@ -256,8 +290,10 @@ def fit_rigid(
 
     Returns:
         A ``PoseFit`` (R, t in the dtype of P; half precision is computed in float32).
-        Fewer than 3 points of positive weight, or collinear ones, leave the rotation
-        about their line free: ``underdetermined``.
+        Fewer than 3 points of positive weight (n = 0 included), or points whose spread
+        off their principal line is within 16 eps of the cloud's extent (collinear, in P
+        or in Q), leave the rotation about that line free: ``underdetermined``, never
+        a success, whatever the solver did.
 
     Examples:
         >>> P = jnp.array([[1.0, 0, 0], [0, 2, 0], [0, 0, 3], [1, 1, 1]])
@@ -273,9 +309,11 @@ def fit_rigid(
     check_same_count(name, ("P", P, -2), ("Q", Q, -2))
     out_dtype, dtype = work_dtype(name, P, Q)
     R0, t0, weights = _prepare_pose(name, dtype, P.shape[-2], R0, t0, weights)
-    _check_batch(
+    batch = _check_batch(
         name, [("P", P, 2), ("Q", Q, 2), ("R0", R0, 2), ("t0", t0, 1), ("weights", weights, 1)]
     )
+    if P.shape[-2] == 0:
+        return _cast(_without_points(batch, R0, t0, dtype), out_dtype)
     fit = _fit_rigid(P.astype(dtype), Q.astype(dtype), R0, t0, weights, options)
     return _cast(fit, out_dtype)
 
@@ -288,12 +326,13 @@ def _fit_camera(X, uv, project, camera, R0, t0, weights, in_front, options: FitO
 
     def one(X, uv, R0, t0, weights):
         weights = jnp.ones(X.shape[0], dtype) if weights is None else weights
-        start_ok = jnp.array(True) if R0 is None else so3.is_rotation(R0)
+        start_ok, R0 = _start(R0)
         R0 = so3.identity(dtype=dtype) if R0 is None else R0
         if t0 is None:
             # The centroid of X on the optical axis, 3 rms radii in front (+z).
-            centroid = jnp.mean(X, axis=0)
-            radius = jnp.sqrt(jnp.mean(jnp.sum((X - centroid[None, :]) ** 2, axis=-1)))
+            count = max(X.shape[0], 1)  # no points: t0 = 0, not NaN
+            centroid = jnp.sum(X, axis=0) / count
+            radius = jnp.sqrt(jnp.sum((X - centroid[None, :]) ** 2) / count)
             t0 = jnp.stack([0 * radius, 0 * radius, 3 * radius]) - so3.apply(R0, centroid)
         args = (X, uv, camera, weights)
         sol = optx.least_squares(
@@ -341,7 +380,9 @@ def fit_camera_pose(
         camera: the model's parameters (any pytree of arrays), shared by the batch (for
             per-problem cameras, ``jax.vmap`` this function). ``pinhole``: (fx, fy, cx,
             cy) or None (normalised coordinates); ``bal_project``: (f, k1, k2).
-        R0: initial rotation, shape (..., 3, 3); default identity.
+        R0: initial rotation, shape (..., 3, 3); default identity. A matrix that is
+            not a rotation is replaced by its projection, as in ``fit_rigid``
+            (``invalid_start``).
         t0: initial translation, shape (..., 3); default: the centroid of X on the
             optical axis, 3 rms radii of the cloud in front of the camera (+z, as for
             ``pinhole``; pass t0 for other models).
@@ -352,8 +393,10 @@ def fit_camera_pose(
         options: a ``FitOptions`` (``loss_scale`` in the units of uv: pixels).
 
     Returns:
-        A ``PoseFit`` in the dtype of X. Fewer than 4 points of positive weight, or
-        collinear world points, do not determine the pose: ``underdetermined``.
+        A ``PoseFit`` in the dtype of X. Fewer than 4 points of positive weight (n = 0
+        included; three points have up to four poses, the P3P ambiguity), or collinear
+        world points (as in ``fit_rigid``), do not determine the pose in general:
+        ``underdetermined``, never a success.
 
     Examples:
         >>> X = jnp.array([[0.0, 0, 5], [1, 0, 5], [0, 1, 6], [1, 1, 4], [-1, 0.5, 5]])
@@ -370,9 +413,11 @@ def fit_camera_pose(
     check_same_count(name, ("X", X, -2), ("uv", uv, -2))
     out_dtype, dtype = work_dtype(name, X, uv)
     R0, t0, weights = _prepare_pose(name, dtype, X.shape[-2], R0, t0, weights)
-    _check_batch(
+    batch = _check_batch(
         name, [("X", X, 2), ("uv", uv, 2), ("R0", R0, 2), ("t0", t0, 1), ("weights", weights, 1)]
     )
+    if X.shape[-2] == 0:
+        return _cast(_without_points(batch, R0, t0, dtype), out_dtype)
     if camera is not None:
         camera = jax.tree_util.tree_map(lambda c: jnp.asarray(c).astype(dtype), camera)
     in_front = default_in_front(project) if in_front is None else in_front
