@@ -19,7 +19,7 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
-from ._numerics import broadcast_batch, eps, prepare, safe_sqrt
+from ._numerics import broadcast_batch, check_batch, eps, prepare, safe_sqrt
 from ._quat import to_matrix_raw
 from ._skew import cross, hat_raw
 from ._so3 import matvec_raw, transpose
@@ -255,6 +255,7 @@ def _prepare_pairs(fn: str, a: ArrayLike, b: ArrayLike, weights: ArrayLike | Non
     check_samples(fn, "a", a, (3,))
     check_samples(fn, "b", b, (3,))
     w = prepare_weights(fn, weights, a.shape[-2], a.dtype)
+    check_batch(fn, [("a", a, 2), ("b", b, 2), ("weights", w, 1)])
     a, b, w = broadcast_batch((a, 2), (b, 2), (w, 1))
     # Negative weights have no least-squares meaning (scipy raises): NaN, as NaN weights.
     return a, b, jnp.where(w < 0, jnp.nan, w), dtype

@@ -15,7 +15,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from ._align import check_samples, prepare_weights
-from ._numerics import broadcast_batch, eps, prepare, safe_norm
+from ._numerics import broadcast_batch, check_batch, eps, prepare, safe_norm
 from ._skew import cross
 from ._so3 import (
     _project_raw,
@@ -32,6 +32,7 @@ def _prepare_samples(fn: str, R: ArrayLike, weights: ArrayLike | None):
     (R,), dtype = prepare(fn, ("R", R, (3, 3)))
     check_samples(fn, "R", R, (3, 3))
     w = prepare_weights(fn, weights, R.shape[-3], R.dtype)
+    check_batch(fn, [("R", R, 3), ("weights", w, 1)])
     R, w = broadcast_batch((R, 2), (w, 0))
     return R, w, dtype
 

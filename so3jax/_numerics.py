@@ -39,13 +39,16 @@ def _shape_str(trailing: Sequence[int]) -> str:
 
 
 def check_shape(fn: str, arg: str, x: Array, trailing: Sequence[int]) -> None:
-    """Raise ``ValueError`` unless ``x.shape`` ends with ``trailing``."""
+    """Raise ``ValueError`` unless ``x.shape`` ends with ``trailing`` and ``x`` is real."""
     k = len(trailing)
     if x.ndim < k or tuple(x.shape[x.ndim - k :]) != tuple(trailing):
         raise ValueError(
             f"so3jax.{fn}: expected {arg} of shape {_shape_str(trailing)}, "
             f"got shape {tuple(x.shape)}"
         )
+    if jnp.issubdtype(x.dtype, jnp.complexfloating):
+        # jnp's astype would drop the imaginary part with only a warning.
+        raise ValueError(f"so3jax.{fn}: expected {arg} to be real, got dtype {x.dtype}")
 
 
 def prepare(fn: str, *args: tuple[str, ArrayLike, Sequence[int]]) -> tuple[list[Array], np.dtype]:
@@ -58,9 +61,6 @@ def prepare(fn: str, *args: tuple[str, ArrayLike, Sequence[int]]) -> tuple[list[
     arrays = [jnp.asarray(value) for _, value, _ in args]
     for (name, _, trailing), x in zip(args, arrays, strict=True):
         check_shape(fn, name, x, trailing)
-        if jnp.issubdtype(x.dtype, jnp.complexfloating):
-            # jnp's astype would drop the imaginary part with only a warning.
-            raise ValueError(f"so3jax.{fn}: expected {name} to be real, got dtype {x.dtype}")
     if len(arrays) > 1:
         named = [(name, x, len(core)) for (name, _, core), x in zip(args, arrays, strict=True)]
         check_batch(fn, named)
