@@ -260,14 +260,22 @@ def test_hessian_of_project_is_finite_and_matches_differences_of_its_jacobian(dt
             np.testing.assert_allclose(np.einsum("ijkl,kl->ij", np.asarray(H[k]), E), fd, atol=1e-7)
 
 
-def test_hessians_of_chordal_mean_and_align_vectors_are_finite(dtype):
+def _hvp(f, x, v):
+    """Hessian-vector product of a scalar f: forward over reverse."""
+    return jax.jvp(jax.grad(f), (x,), (v,))[1]
+
+
+def test_second_derivatives_of_chordal_mean_and_align_vectors_are_finite(dtype):
+    g = np.random.default_rng(8)
     R = jnp.asarray(_hessian_rotations(), dtype)
-    H = jax.hessian(lambda x: so3.chordal_mean(x)[0, 2])(R)
-    assert np.all(np.isfinite(np.asarray(H)))
-    a = jnp.asarray(np.random.default_rng(8).normal(size=(5, 3)), dtype)
+    dR = jnp.asarray(g.normal(size=R.shape), dtype)
+    hvp = _hvp(lambda x: so3.chordal_mean(x)[0, 2], R, dR)
+    assert np.all(np.isfinite(np.asarray(hvp)))
+    a = jnp.asarray(g.normal(size=(5, 3)), dtype)
     b = jnp.asarray(np.asarray(so3.apply(R[3], a)), dtype)
-    H = jax.hessian(lambda x: so3.align_vectors(x, b)[1, 0])(a)
-    assert np.all(np.isfinite(np.asarray(H)))
+    da = jnp.asarray(g.normal(size=(5, 3)), dtype)
+    hvp = _hvp(lambda x: so3.align_vectors(x, b)[1, 0], a, da)
+    assert np.all(np.isfinite(np.asarray(hvp)))
 
 
 # --------------------------------------------------------------------------- no hang on Inf
