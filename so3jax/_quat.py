@@ -121,9 +121,9 @@ def to_matrix_raw(q: Array) -> Array:
 def _shepperd(R: Array):
     """The columns of N = s I + 3 K(R) (= 4 q q^T for a rotation) and the largest pivot.
 
-    K is Bar-Itzhack's symmetric 4x4 matrix, linear in R, whose leading eigenvector is
-    the quaternion of the nearest rotation; s = |R|_F / sqrt(3) (1 for a rotation) in
-    place of Shepperd's constant 1 makes the columns blind to a positive scale of R.
+    K is Bar-Itzhack's symmetric 4x4 matrix, linear in R; s = |R|_F / sqrt(3) (1 for a
+    rotation) in place of Shepperd's constant 1 makes the columns blind to a positive
+    scale of R. The comparisons need no s: it is common to the four pivots.
     """
     r00, r01, r02 = R[..., 0, 0], R[..., 0, 1], R[..., 0, 2]
     r10, r11, r12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
@@ -148,46 +148,59 @@ def _pick(choice, k0, k1, k2, k3):
     return jnp.where(pair, jnp.where(first, k0, k1), jnp.where(second, k2, k3))
 
 
-def _refined_column(R: Array) -> list[Array]:
-    """N c for the largest-pivot column c of N, NaN where det R <= 0.
-
-    For a rotation N c = 4 |c| q q.c: the same quaternion. For R off the rotations by
-    delta, c is O(delta) off the leading eigenvector of N while the other eigenvalues
-    of N are O(delta), so one power step leaves O(delta^2): the quaternion of
-    ``project(R)`` to first order (and its first derivative, off the rotations too).
-    det R <= 0 (reflections, singular matrices) has no nearby rotation: NaN.
-    """
-    columns, choice = _shepperd(R)
-    c = [_pick(choice, *(col[i] for col in columns)) for i in range(4)]
-    q = [sum(columns[j][i] * c[j] for j in range(4)) for i in range(4)]
+def _proper(R: Array) -> Array:
+    """det R > 0 (False for NaN): a rotation up to scale and small errors."""
     det = (
         R[..., 0, 0] * (R[..., 1, 1] * R[..., 2, 2] - R[..., 1, 2] * R[..., 2, 1])
         - R[..., 0, 1] * (R[..., 1, 0] * R[..., 2, 2] - R[..., 1, 2] * R[..., 2, 0])
         + R[..., 0, 2] * (R[..., 1, 0] * R[..., 2, 1] - R[..., 1, 1] * R[..., 2, 0])
     )
-    proper = det > 0  # False for NaN
-    return [jnp.where(proper, e, jnp.nan) for e in q]
+    return det > 0
 
 
 def from_matrix_raw(R: Array) -> Array:
-    """Matrix -> unit quaternion with w >= 0 (``_refined_column``, normalised)."""
-    w, x, y, z = _refined_column(R)
+    """Matrix -> unit quaternion with w >= 0: the largest-pivot column, normalised.
+
+    All four candidate columns are formed and the chosen one is scaled by one factor
+    per rotation (its sign for w >= 0, NaN where det R <= 0): stacked candidates and a
+    broadcast factor keep XLA's loop from recomputing the choice per component.
+    """
+    columns, choice = _shepperd(R)
+    cand = _pick(tuple(b[..., None] for b in choice), *(_pack(*col) for col in columns))
+    norm_sq = _pick(choice, *(sum(e * e for e in col) for col in columns))
+    sign = jnp.where(_pick(choice, *(col[0] for col in columns)) < 0, -1.0, 1.0)
+    scale = jnp.where(_proper(R), sign * jax.lax.rsqrt(norm_sq), jnp.nan)
+    return cand * scale[..., None]
+
+
+def from_matrix_fused_raw(R: Array) -> Array:
+    """``from_matrix_raw`` built component by component for larger kernels.
+
+    Inside ``to_axis_angle`` or the means XLA fuses these components into the consumer's
+    loop; ``from_matrix_raw``'s stacked candidates are faster alone.
+    """
+    w, x, y, z = _column(R)
     scale = jax.lax.rsqrt(w * w + x * x + y * y + z * z)
     scale = jnp.where(w < 0, -scale, scale)
     return _pack(w * scale, x * scale, y * scale, z * scale)
 
 
-# Inside ``to_axis_angle`` or the means XLA fuses these components into the consumer's loop.
-from_matrix_fused_raw = from_matrix_raw
+def _column(R: Array) -> list[Array]:
+    """The largest-pivot column of N, NaN where det R <= 0."""
+    columns, choice = _shepperd(R)
+    proper = _proper(R)
+    return [
+        jnp.where(proper, _pick(choice, *(col[i] for col in columns)), jnp.nan) for i in range(4)
+    ]
 
 
 def from_matrix_unnormalized_raw(R: Array) -> Array:
-    """``_refined_column`` unnormalised (any sign and scale): for scale-blind consumers.
+    """The chosen column (any sign and scale, NaN where det R <= 0): for scale-blind consumers.
 
     ``to_rotvec_raw`` is blind to the scale and sign of its input, so ``log`` skips the
     normalisation (an rsqrt whose four users would split XLA's loop in two).
     """
-    return _pack(*_refined_column(R))
+    return _pack(*_column(R))
 
 
 def exp_raw(q: Array) -> Array:
@@ -521,15 +534,14 @@ def from_matrix(R: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 4"]:
     Branchless Shepperd (1978) / Markley (2008): the four candidates 4 q_k q are the
     columns of the symmetric matrix N = 4 q q^T, formed from sums and differences of
     the entries of R; the column with the largest pivot 4 q_k^2 (s + tr R or
-    s + 2 R_kk - tr R, s = |R|_F / sqrt(3) = 1) is taken, multiplied by N once more and
-    normalised. Exact for 180-degree rotations (no division by a vanishing w).
+    s + 2 R_kk - tr R, s = |R|_F / sqrt(3) = 1) is normalised (one square root).
+    Exact for 180-degree rotations (no division by a vanishing w).
 
     Matrices that are not rotations: a positive multiple c R gives the quaternion of R
-    (to rounding); a slightly non-orthogonal M = R0 + E gives the quaternion of the
-    nearest rotation ``project(M)`` up to O(|E|^2) (N is Bar-Itzhack's matrix, whose
-    leading eigenvector is that quaternion, and the product by N is one power step);
-    det M <= 0 (a reflection, a singular matrix), which has no nearby rotation, gives
-    NaN. For M far from a rotation with det M > 0, use ``so3jax.project`` first.
+    (to rounding); a slightly non-orthogonal M = R0 + E gives a unit quaternion within
+    about |E| of that of the nearest rotation (use ``so3jax.project`` first if the
+    nearest rotation itself is needed); det M <= 0 (a reflection, a singular matrix),
+    which has no nearby rotation, gives NaN.
     ``log``, ``to_axis_angle`` and ``euler.from_matrix`` share this extraction.
 
     Args:

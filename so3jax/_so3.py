@@ -162,8 +162,8 @@ def log(R: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3"]:
     log(R) = theta v / |v|. No arccos of the trace: accurate to a few ulp on all of
     [0, pi] in float32, including near pi, with finite derivatives at 0 and pi.
     At exactly pi the sign of the result is the one with w >= 0 in the quaternion.
-    Non-rotations as in ``quat.from_matrix``: blind to a positive scale, the nearest
-    rotation to second order for a slightly non-orthogonal R, NaN for det R <= 0.
+    Non-rotations as in ``quat.from_matrix``: blind to a positive scale, within about
+    |E| of the nearest rotation for a slightly non-orthogonal R + E, NaN for det R <= 0.
 
     Args:
         R: rotation matrices, shape (..., 3, 3).
