@@ -18,6 +18,7 @@ angles taken from well-conditioned pairs of quaternion entries.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import cast
 
@@ -111,24 +112,8 @@ def _product(p: list, q: list) -> list:
     ]
 
 
-def _to_matrix_short_raw(angles: Array, axes: tuple[int, ...], extrinsic: bool) -> Array:
-    """``to_matrix_raw`` for one or two axes."""
-    factors = []
-    for n, ax in enumerate(axes):
-        half = 0.5 * angles[..., n]
-        s, c = sinc_cos(half * half)
-        q: list = [c, None, None, None]
-        q[1 + ax] = half * s
-        factors.append(q)
-    if extrinsic:
-        factors = factors[::-1]
-    q = factors[0] if len(factors) == 1 else _product(factors[0], factors[1])
-    zero = jnp.zeros_like(angles[..., 0])
-    return quat_to_matrix_raw(jnp.stack([zero if c is None else c for c in q], axis=-1))
-
-
-def to_matrix_raw(angles: Array, axes: tuple[int, int, int], extrinsic: bool) -> Array:
-    """The product of the three elementary rotations, through their quaternions.
+def to_matrix_raw(angles: Array, axes: tuple[int, ...], extrinsic: bool) -> Array:
+    """The product of the (one to three) elementary rotations, through their quaternions.
 
     Half angles: (cos(a/2), sin(a/2) e_axis) from the polynomial ``sinc_cos`` (no call
     of XLA's sin or cos), multiplied with the zero components skipped, then one
@@ -143,7 +128,7 @@ def to_matrix_raw(angles: Array, axes: tuple[int, int, int], extrinsic: bool) ->
         factors.append(q)
     if extrinsic:
         factors = factors[::-1]
-    q = _product(_product(factors[0], factors[1]), factors[2])
+    q = functools.reduce(_product, factors)
     zero = jnp.zeros_like(angles[..., 0])
     return quat_to_matrix_raw(jnp.stack([zero if c is None else c for c in q], axis=-1))
 
@@ -274,7 +259,7 @@ def to_matrix(angles: Real[ArrayLike, "*batch 3"], seq: str) -> Float[Array, "*b
     axes, extrinsic = _parse_any_seq("euler.to_matrix", seq)
     if len(axes) == 3:
         (angles,), dtype = prepare("euler.to_matrix", ("angles", angles, (3,)))
-        return to_matrix_raw(angles, cast("tuple[int, int, int]", axes), extrinsic).astype(dtype)
+        return to_matrix_raw(angles, axes, extrinsic).astype(dtype)
     n = len(axes)
     shape = jnp.shape(angles)
     if not shape or shape[-1] != n:
@@ -285,7 +270,7 @@ def to_matrix(angles: Real[ArrayLike, "*batch 3"], seq: str) -> Float[Array, "*b
             f"three-letter seq, one of {', '.join(VALID_SEQS)}"
         )
     (angles,), dtype = prepare("euler.to_matrix", ("angles", angles, (n,)))
-    return _to_matrix_short_raw(angles, axes, extrinsic).astype(dtype)
+    return to_matrix_raw(angles, axes, extrinsic).astype(dtype)
 
 
 def from_matrix(R: Real[ArrayLike, "*batch 3 3"], seq: str) -> Float[Array, "*batch 3"]:
