@@ -19,7 +19,7 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
-from ._numerics import broadcast_batch, check_batch, eps, prepare, safe_sqrt
+from ._numerics import broadcast_batch, check_batch, eps, prepare, safe_divide, safe_sqrt
 from ._quat import to_matrix_raw
 from ._skew import cross, hat_raw
 from ._so3 import matvec_raw, transpose
@@ -236,12 +236,6 @@ def _weighted_sum(w: Array, x: Array) -> Array:
     return jnp.einsum("...n,...nk->...k", w, x)
 
 
-def _ratio(num: Array, den: Array, empty: float) -> Array:
-    """num / den, and ``empty`` where den == 0 (no data); NaN stays NaN; finite gradients."""
-    none = den == 0
-    return jnp.where(none, empty, num / jnp.where(none, 1.0, den))
-
-
 def _prepare_pairs(fn: str, a: ArrayLike, b: ArrayLike, weights: ArrayLike | None):
     shape_a: tuple[int, ...] = tuple(np.shape(a))
     shape_b: tuple[int, ...] = tuple(np.shape(b))
@@ -285,7 +279,7 @@ def align_vectors_raw(a: Array, b: Array, w: Array, weighted: bool = True):
 def _rmsd(a: Array, b: Array, R: Array, w_fit: Array) -> Array:
     residual = a - jnp.einsum("...ij,...nj->...ni", R, b)
     sq = jnp.einsum("...n,...ni,...ni->...", w_fit, residual, residual)
-    return safe_sqrt(_ratio(sq, jnp.sum(w_fit, axis=-1), 0.0))
+    return safe_sqrt(safe_divide(sq, jnp.sum(w_fit, axis=-1), 0.0))
 
 
 def _sensitivity(H: Array, s: Array, generic: Array, w: Array, count: Array) -> Array:
@@ -484,8 +478,8 @@ def umeyama(
     """
     a, b, w, dtype = _prepare_pairs("umeyama", a, b, weights)
     total = jnp.sum(w, axis=-1)
-    mu_a = _ratio(_weighted_sum(w, a), total[..., None], 0.0)
-    mu_b = _ratio(_weighted_sum(w, b), total[..., None], 0.0)
+    mu_a = safe_divide(_weighted_sum(w, a), total[..., None], 0.0)
+    mu_b = safe_divide(_weighted_sum(w, b), total[..., None], 0.0)
     a_c = a - mu_a[..., None, :]
     b_c = b - mu_b[..., None, :]
     H = jnp.einsum("...n,...ni,...nj->...ij", w, a_c, b_c)
@@ -493,7 +487,7 @@ def umeyama(
     if with_scale:
         var_b = jnp.einsum("...n,...ni,...ni->...", w, b_c, b_c)
         # The common factor 1/W cancels in tr(R^T Sigma) / sigma_b^2.
-        s = _ratio(jnp.einsum("...ij,...ij->...", R, H), var_b, 1.0)
+        s = safe_divide(jnp.einsum("...ij,...ij->...", R, H), var_b, 1.0)
     else:
         s = jnp.where(jnp.isnan(R[..., 0, 0]), jnp.nan, jnp.ones(R.shape[:-2], dtype=R.dtype))
     t = mu_a - s[..., None] * matvec_raw(R, mu_b)

@@ -15,7 +15,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from ._align import check_samples, prepare_weights
-from ._numerics import broadcast_batch, check_batch, eps, prepare, safe_norm
+from ._numerics import broadcast_batch, check_batch, eps, prepare, safe_divide, safe_norm
 from ._skew import cross
 from ._so3 import (
     _project_raw,
@@ -98,9 +98,7 @@ def _solve3(M: Array, v: Array) -> Array:
     rows = jnp.stack([cross(c1, c2), cross(c2, c0), cross(c0, c1)], axis=-2)
     det = jnp.sum(c0 * rows[..., 0, :], axis=-1)
     # det = 0 only without data (all weights zero): no step, and a zero derivative.
-    singular = det == 0
-    x = jnp.einsum("...ij,...j->...i", rows, v) / jnp.where(singular, 1.0, det)[..., None]
-    return jnp.where(singular[..., None], 0.0, x)
+    return safe_divide(jnp.einsum("...ij,...j->...i", rows, v), det[..., None])
 
 
 def _implicit_step(X: Array, M: Array, F: Array) -> Array:
@@ -171,11 +169,11 @@ def _median_step(X: Array, R: Array, w: Array) -> Array:
     r, u, dist, at_x, w_away = _weiszfeld_parts(X, R, w, _near(R))
     pull = jnp.einsum("...n,...ni->...i", w_away, u)
     inv = jnp.sum(w_away / dist, axis=-1)
-    T = pull / jnp.where(inv > 0, inv, 1.0)[..., None]
+    T = safe_divide(pull, inv[..., None])
     eta = jnp.sum(jnp.where(at_x, w, 0.0), axis=-1)
     pull_norm = jnp.sqrt(jnp.sum(pull * pull, axis=-1))
-    shrink = jnp.maximum(0.0, 1.0 - eta / jnp.where(pull_norm > 0, pull_norm, 1.0))
-    T = jnp.where(pull_norm > 0, shrink, 0.0)[..., None] * T
+    shrink = jnp.maximum(0.0, 1.0 - safe_divide(eta, pull_norm))
+    T = jnp.where(pull_norm == 0, 0.0, shrink)[..., None] * T
     # Weiszfeld crawls near the median: linearly with a ratio near 1 when the median
     # is a sample it approaches, and slowly too when the median is close to one.
     # Two more candidates fix both: the Newton step on sum_i w_i u_i = 0 (quadratic
@@ -218,7 +216,7 @@ def geodesic_median_raw(R: Array, w: Array, tol: float, max_iter: int) -> Array:
     # samples: their weighted tangent average).
     w_on = jnp.where(at_x, w, 0.0)
     eta = jnp.sum(w_on, axis=-1)
-    r_on = jnp.einsum("...n,...ni->...i", w_on, r) / jnp.where(eta > 0, eta, 1.0)[..., None]
+    r_on = safe_divide(jnp.einsum("...n,...ni->...i", w_on, r), eta[..., None])
     snapped = matmul_raw(X, exp_raw(jnp.where(on_sample[..., None], r_on, 0.0)))
     return jnp.where(on_sample[..., None, None], snapped, free)
 

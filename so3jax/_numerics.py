@@ -124,6 +124,14 @@ def safe_sqrt(x: Array) -> Array:
     return jnp.where(nonpositive, 0.0, jnp.sqrt(jnp.where(nonpositive, 1.0, x)))
 
 
+def safe_divide(num: Array, den: Array, at_zero: ArrayLike = 0.0) -> Array:
+    """num / den, and ``at_zero`` where den == 0 (no data, a zero vector), with finite
+    derivatives there (the double ``where``). NaN in gives NaN out: NaN is not 0. The
+    one guarded division."""
+    zero = den == 0
+    return jnp.where(zero, at_zero, num / jnp.where(zero, 1.0, den))
+
+
 def safe_norm(v: Array, axis: int = -1, keepdims: bool = False) -> Array:
     """Euclidean norm whose gradient at 0 is 0 instead of NaN (NaN stays NaN)."""
     return safe_sqrt(jnp.sum(v * v, axis=axis, keepdims=keepdims))

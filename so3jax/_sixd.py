@@ -11,7 +11,7 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
-from ._numerics import eps, prepare
+from ._numerics import eps, prepare, safe_divide
 from ._typing import Float, Real
 
 # a2 counts as parallel to a1 when its component orthogonal to b1 is below this many
@@ -37,7 +37,7 @@ def _rescale(v: Array) -> Array:
     """v / max |v_i| (v itself when 0): only directions matter, and squares of the
     rescaled vector neither overflow nor underflow. NaN propagates through the max."""
     scale = jnp.max(jnp.abs(v), axis=-1, keepdims=True)
-    return v / jnp.where(scale > 0, scale, 1.0)
+    return safe_divide(v, scale, v)
 
 
 def from_6d_raw(x: Array) -> Array:

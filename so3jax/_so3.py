@@ -27,6 +27,7 @@ from ._numerics import (
     default_float,
     float_dtype,
     prepare,
+    safe_divide,
     safe_norm,
     safe_sqrt,
 )
@@ -618,7 +619,7 @@ def from_axis_angle(
     """
     (axis, angle), dtype = prepare("from_axis_angle", ("axis", axis, (3,)), ("angle", angle, ()))
     norm = safe_norm(axis, keepdims=True)
-    unit = axis / jnp.where(norm > 0, norm, 1.0)
+    unit = safe_divide(axis, norm, axis)
     unit, angle = broadcast_batch((unit, 1), (angle, 0))
     return exp_raw(angle[..., None] * unit).astype(dtype)
 
@@ -646,9 +647,8 @@ def to_axis_angle(
     q = from_matrix_fused_raw(R)
     v = q[..., 1:]
     norm = safe_norm(v, keepdims=True)
-    at_identity = norm == 0  # NaN is not 0: NaN in gives NaN out
     x_axis = jnp.zeros_like(v).at[..., 0].set(1.0)
-    axis = jnp.where(at_identity, x_axis, v / jnp.where(at_identity, 1.0, norm))
+    axis = safe_divide(v, norm, x_axis)
     angle = 2.0 * atan2(norm[..., 0], q[..., 0])
     return axis.astype(dtype), angle.astype(dtype)
 
