@@ -38,3 +38,11 @@ class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "The view graph is not connected: the relative rotations do not fix the "
         "rotations of one component with respect to another."
     )
+    local_minimum = (
+        "The solver converged, but to a pose whose cost is higher than that of another "
+        "pose it knows (the closed-form estimate): a local minimum, not the answer."
+    )
+    residual_too_large = (
+        "The solver converged, but the robust RMS residual exceeds the stated noise "
+        "level times the allowed factor: the data are not explained by the pose."
+    )

@@ -33,6 +33,7 @@ from .._solvers.checks import (
 from .._solvers.results import RESULTS
 from .._solvers.robust import LossKind, RobustLoss, check_loss
 from ._lie import LieGaussNewton, LieLevenbergMarquardt
+from ._pnp import solve_pnp_one
 from ._residuals import (
     Reprojection,
     default_in_front,
@@ -40,6 +41,7 @@ from ._residuals import (
     rigid_normal_equations,
     rigid_residuals,
 )
+from ._status import PoseFit, collinear, outcome, robust_cost
 
 
 class FitOptions(eqx.Module):
@@ -58,6 +60,11 @@ class FitOptions(eqx.Module):
             rotation, relative to abs(t) plus absolute for the translation); None:
             1e-10 in float64, 1e-5 in float32.
         max_steps: iterations per problem (each one evaluates the residual once).
+        noise: the noise level sigma of the observations, per coordinate, in the
+            residual's units (pixels for ``fit_camera_pose``), or None (unknown). Given,
+            a converged fit succeeds only if its robust RMS residual (from the median
+            of the squared residuals) is at most ``NOISE_FACTOR`` (3) times sigma,
+            ``residual_too_large`` otherwise.
     """
 
     loss: LossKind = eqx.field(static=True, default=None)
@@ -68,41 +75,17 @@ class FitOptions(eqx.Module):
     rtol: float | None = None
     atol: float | None = None
     max_steps: int = eqx.field(static=True, default=100)
+    noise: float | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         check_loss("FitOptions", self.loss)
+        if self.noise is not None and not self.noise > 0:
+            raise ValueError(f"FitOptions: noise must be positive or None, got {self.noise!r}")
         if self.solver not in ("levenberg_marquardt", "gauss_newton"):
             raise ValueError(
                 f"FitOptions: unknown solver {self.solver!r}; expected "
                 "'levenberg_marquardt' or 'gauss_newton'"
             )
-
-
-class PoseFit(eqx.Module):
-    """The fitted poses of a batch of problems (every field has the batch shape in front).
-
-    Attributes:
-        R: rotations, shape (..., 3, 3).
-        t: translations, shape (..., 3).
-        result: per-problem outcome, a ``so3jax.fitting.RESULTS`` item: ``successful``,
-            ``nonlinear_max_steps_reached``, ``nonfinite``, ``underdetermined`` (too few
-            points, or collinear ones), ``invalid_start`` (R0 is not a rotation; the
-            solve started from its projection, and R is a rotation all the same) or
-            ``behind_camera`` (``fit_camera_pose``: a cheirality failure).
-        steps: iterations taken (residual evaluations).
-        cost: final robust cost sum_i rho(w_i |r_i|^2).
-    """
-
-    R: Array
-    t: Array
-    result: RESULTS
-    steps: Array
-    cost: Array
-
-    @property
-    def success(self) -> Array:
-        """``result == RESULTS.successful``, shape (...)."""
-        return self.result == RESULTS.successful
 
 
 def default_tolerance(dtype) -> float:
@@ -118,58 +101,12 @@ def _solver(options: FitOptions, dtype, normal_equations: Callable):
     return kind(rtol, atol, loss=loss, normal_equations=normal_equations)
 
 
-def _collinear(X: Array, weights: Array) -> Array:
-    """True if the points of positive weight are fewer than 3 or lie on one line.
-
-    The test measures distances from the principal axis on the points themselves, not
-    on squared moments (whose rounding hides a width below sqrt(eps) of the length),
-    against 16 eps of the cloud's extent."""
-    used = weights > 0
-    count = jnp.sum(used)
-    w = used.astype(X.dtype)
-    centre = (w @ X) / jnp.maximum(count, 1).astype(X.dtype)
-    C = (X - centre[None, :]) * w[:, None]
-    _, vectors = jnp.linalg.eigh(C.T @ C)
-    axis = vectors[:, -1]
-    off_axis = C - (C @ axis)[:, None] * axis[None, :]
-    extent = jnp.max(jnp.abs(C), initial=0)
-    width = jnp.max(jnp.abs(off_axis), initial=0)
-    return (count < 3) | (width <= 16 * jnp.finfo(X.dtype).eps * extent)
-
-
 def _start(R0: Array | None) -> tuple[Array, Array | None]:
     """(whether R0 is a rotation, the nearest rotation to R0): the solve starts from the
     projection, so that its iterates, retracted on the left, stay rotations."""
     if R0 is None:
         return jnp.array(True), None
     return as_rotation(R0)
-
-
-def _outcome(
-    sol, start_ok: Array, determined: Array, geometric: Callable, cost: Callable
-) -> PoseFit:
-    """The ``PoseFit`` of one solve, with the checks the solver cannot make itself.
-
-    Precedence: underdetermined data, then an invalid start, then the solver's own
-    outcome, then (for a converged fit only) the cheirality check."""
-    R, t = sol.value
-    result = RESULTS.promote(sol.result)
-    result = RESULTS.where(
-        (result != RESULTS.successful) | geometric(R, t), result, RESULTS.behind_camera
-    )
-    result = RESULTS.where(start_ok, result, RESULTS.invalid_start)
-    result = RESULTS.where(determined, result, RESULTS.underdetermined)
-    return PoseFit(R, t, result, sol.stats["num_steps"], cost((R, t)))
-
-
-def _robust_cost(residual_fn: Callable, args: tuple, loss: RobustLoss) -> Callable:
-    """y -> sum_k rho(|r_k|^2) of a residual function with (n, d) blocks."""
-
-    def cost(y):
-        r = residual_fn(y, args)
-        return jnp.sum(loss.rho(jnp.sum(r * r, axis=-1)))
-
-    return cost
 
 
 def _map_problems(one: Callable, arrays: list[tuple[Array | None, int]]) -> PoseFit:
@@ -201,20 +138,36 @@ def _fit_rigid(P, Q, R0, t0, weights, options: FitOptions) -> PoseFit:
     def one(P, Q, R0, t0, weights):
         weights = jnp.ones(P.shape[0], dtype) if weights is None else weights
         start_ok, R0 = _start(R0)
-        if R0 is None:  # the weighted least-squares optimum (Kabsch/Umeyama)
-            _, R0, _ = so3.umeyama(Q, P, weights=weights, with_scale=False)
-        if t0 is None:  # the optimal translation for R0
-            total = jnp.maximum(jnp.sum(weights), jnp.finfo(dtype).tiny)
-            t0 = (weights @ Q - so3.apply(R0, weights @ P)) / total
+        # The weighted least-squares optimum (Kabsch/Umeyama): the default start, and
+        # the pose that a converged fit from another start must not cost more than.
+        _, R_known, _ = so3.umeyama(Q, P, weights=weights, with_scale=False)
+        R0 = R_known if R0 is None else R0
+        if t0 is None:
+            t0 = _rigid_translation(P, Q, R0, weights)
         args = (P, Q, weights)
         sol = optx.least_squares(
             rigid_residuals, solver, (R0, t0), args, max_steps=options.max_steps, throw=False
         )
-        determined = ~_collinear(P, weights) & ~_collinear(Q, weights)
-        cost = _robust_cost(rigid_residuals, args, solver.loss)
-        return _outcome(sol, start_ok, determined, lambda R, t: jnp.array(True), cost)
+        return outcome(
+            sol,
+            start_ok=start_ok,
+            determined=~collinear(P, weights) & ~collinear(Q, weights),
+            geometric=lambda R, t: jnp.array(True),
+            cost=robust_cost(rigid_residuals, args, solver.loss),
+            known_pose=(R_known, _rigid_translation(P, Q, R_known, weights)),
+            residual=lambda y: rigid_residuals(y, args),
+            weights=weights,
+            noise=options.noise,
+            scale=jnp.max(jnp.abs(Q), initial=0),
+        )
 
     return _map_problems(one, [(P, 2), (Q, 2), (R0, 2), (t0, 1), (weights, 1)])
+
+
+def _rigid_translation(P: Array, Q: Array, R: Array, weights: Array) -> Array:
+    """The optimal translation for R: mean_w(Q) - R mean_w(P)."""
+    total = jnp.maximum(jnp.sum(weights), jnp.finfo(P.dtype).tiny)
+    return (weights @ Q - so3.apply(R, weights @ P)) / total
 
 
 def _prepare_pose(name: str, dtype, n: int, R0, t0, weights):
@@ -247,6 +200,7 @@ def _without_points(batch: tuple[int, ...], R0, t0, dtype) -> PoseFit:
         jnp.broadcast_to(R, batch + (3, 3)),
         jnp.broadcast_to(t, batch + (3,)),
         result,
+        jnp.zeros(batch, bool),
         jnp.zeros(batch, int),
         jnp.zeros(batch, dtype),
     )
@@ -254,7 +208,12 @@ def _without_points(batch: tuple[int, ...], R0, t0, dtype) -> PoseFit:
 
 def _cast(fit: PoseFit, dtype) -> PoseFit:
     return PoseFit(
-        fit.R.astype(dtype), fit.t.astype(dtype), fit.result, fit.steps, fit.cost.astype(dtype)
+        fit.R.astype(dtype),
+        fit.t.astype(dtype),
+        fit.result,
+        fit.converged,
+        fit.steps,
+        fit.cost.astype(dtype),
     )
 
 
@@ -273,7 +232,9 @@ def fit_rigid(
     closed form, and the default start is that closed form; robust losses (Huber,
     Cauchy, ...) discount outliers. Levenberg-Marquardt on SO(3) x R^3
     (``LieLevenbergMarquardt``), with each point's Jacobian [apply_jacobian(R, p_i), I]
-    in closed form.
+    in closed form. A fit from a given start that converges to a higher cost than the
+    closed form is a ``local_minimum``; with ``FitOptions.noise`` given, one whose
+    robust RMS residual exceeds 3 times it is ``residual_too_large``.
 
     Args:
         P: source points, shape (..., n, 3).
@@ -318,6 +279,23 @@ def fit_rigid(
     return _cast(fit, out_dtype)
 
 
+def _centroid_start(X: Array, R0: Array) -> Array:
+    """The translation that puts the centroid of X on the optical axis, 3 rms radii in
+    front of the camera (+z), seen from R0."""
+    count = max(X.shape[0], 1)  # no points: t0 = 0, not NaN
+    centroid = jnp.sum(X, axis=0) / count
+    radius = jnp.sqrt(jnp.sum((X - centroid[None, :]) ** 2) / count)
+    return jnp.stack([0 * radius, 0 * radius, 3 * radius]) - so3.apply(R0, centroid)
+
+
+def _normalised(uv: Array, camera) -> Array:
+    """Pinhole pixels to normalised image coordinates ((u - cx) / fx, (v - cy) / fy)."""
+    if camera is None:
+        return uv
+    K = jnp.asarray(camera)
+    return (uv - K[None, 2:4]) / K[None, 0:2]
+
+
 @eqx.filter_jit
 def _fit_camera(X, uv, project, camera, R0, t0, weights, in_front, options: FitOptions) -> PoseFit:
     dtype = X.dtype
@@ -327,24 +305,36 @@ def _fit_camera(X, uv, project, camera, R0, t0, weights, in_front, options: FitO
     def one(X, uv, R0, t0, weights):
         weights = jnp.ones(X.shape[0], dtype) if weights is None else weights
         start_ok, R0 = _start(R0)
+        if project is pinhole:
+            # The globally correct closed form: the default start, and the pose that a
+            # converged fit from another start must not cost more than.
+            known = solve_pnp_one(X, _normalised(uv, camera), weights)
+            if R0 is None:
+                R0, t0 = known[0], known[1] if t0 is None else t0
         R0 = so3.identity(dtype=dtype) if R0 is None else R0
-        if t0 is None:
-            # The centroid of X on the optical axis, 3 rms radii in front (+z).
-            count = max(X.shape[0], 1)  # no points: t0 = 0, not NaN
-            centroid = jnp.sum(X, axis=0) / count
-            radius = jnp.sqrt(jnp.sum((X - centroid[None, :]) ** 2) / count)
-            t0 = jnp.stack([0 * radius, 0 * radius, 3 * radius]) - so3.apply(R0, centroid)
+        t0 = _centroid_start(X, R0) if t0 is None else t0
+        if project is not pinhole:
+            known = (R0, t0)  # LM never ends above its start: no certificate
         args = (X, uv, camera, weights)
         sol = optx.least_squares(
             residual, solver, (R0, t0), args, max_steps=options.max_steps, throw=False
         )
-        determined = (jnp.sum(weights > 0) >= 4) & ~_collinear(X, weights)
 
         def visible(R, t):
             return jnp.all(in_front(X @ R.T + t[None, :]) | (weights <= 0))
 
-        cost = _robust_cost(residual, args, solver.loss)
-        return _outcome(sol, start_ok, determined, visible, cost)
+        return outcome(
+            sol,
+            start_ok=start_ok,
+            determined=(jnp.sum(weights > 0) >= 4) & ~collinear(X, weights),
+            geometric=visible,
+            cost=robust_cost(residual, args, solver.loss),
+            known_pose=known,
+            residual=lambda y: residual(y, args),
+            weights=weights,
+            noise=options.noise,
+            scale=jnp.max(jnp.abs(uv), initial=0),
+        )
 
     return _map_problems(one, [(X, 2), (uv, 2), (R0, 2), (t0, 1), (weights, 1)])
 
@@ -369,6 +359,10 @@ def fit_camera_pose(
     [apply_jacobian(R, X_i), I]. A problem succeeds only if it converged and every point
     of positive weight ends in front of the camera (``in_front``): a pose that explains
     the image with the scene behind the camera is ``behind_camera``, not a success.
+    With ``pinhole``, the closed-form pose (``solve_pnp``) is the default start and a
+    certificate: a fit from a given start that converges to a higher cost than the
+    closed form is a ``local_minimum``, not a success. With ``FitOptions.noise`` given,
+    a fit whose robust RMS residual exceeds 3 times it is ``residual_too_large``.
 
     Args:
         X: world points, shape (..., n, 3).
@@ -380,11 +374,13 @@ def fit_camera_pose(
         camera: the model's parameters (any pytree of arrays), shared by the batch (for
             per-problem cameras, ``jax.vmap`` this function). ``pinhole``: (fx, fy, cx,
             cy) or None (normalised coordinates); ``bal_project``: (f, k1, k2).
-        R0: initial rotation, shape (..., 3, 3); default identity. A matrix that is
-            not a rotation is replaced by its projection, as in ``fit_rigid``
-            (``invalid_start``).
-        t0: initial translation, shape (..., 3); default: the centroid of X on the
-            optical axis, 3 rms radii of the cloud in front of the camera (+z, as for
+        R0: initial rotation, shape (..., 3, 3). Default: for ``pinhole``, the
+            closed-form ``solve_pnp`` (no initial guess needed); for other models the
+            identity. A matrix that is not a rotation is replaced by its projection,
+            as in ``fit_rigid`` (``invalid_start``).
+        t0: initial translation, shape (..., 3). Default: with R0 also omitted and
+            ``pinhole``, the closed form's; otherwise the centroid of X on the optical
+            axis, 3 rms radii of the cloud in front of the camera (+z, as for
             ``pinhole``; pass t0 for other models).
         in_front: cheirality test on camera-frame points (..., 3) -> (...); default
             ``pinhole_in_front`` for ``pinhole``, ``bal_in_front`` for ``bal_project``,
