@@ -16,9 +16,9 @@ from jax.typing import ArrayLike
 
 from ._align import check_samples, prepare_weights
 from ._numerics import broadcast_batch, check_batch, eps, prepare, safe_divide, safe_norm
+from ._polar import project_raw as _project_raw
 from ._skew import cross
 from ._so3 import (
-    _project_raw,
     exp_raw,
     log_raw,
     matmul_raw,
