@@ -37,6 +37,7 @@ from ._pnp import solve_pnp_one
 from ._residuals import (
     Reprojection,
     default_in_front,
+    normalised_coordinates,
     pinhole,
     rigid_normal_equations,
     rigid_residuals,
@@ -288,14 +289,6 @@ def _centroid_start(X: Array, R0: Array) -> Array:
     return jnp.stack([0 * radius, 0 * radius, 3 * radius]) - so3.apply(R0, centroid)
 
 
-def _normalised(uv: Array, camera) -> Array:
-    """Pinhole pixels to normalised image coordinates ((u - cx) / fx, (v - cy) / fy)."""
-    if camera is None:
-        return uv
-    K = jnp.asarray(camera)
-    return (uv - K[None, 2:4]) / K[None, 0:2]
-
-
 @eqx.filter_jit
 def _fit_camera(X, uv, project, camera, R0, t0, weights, in_front, options: FitOptions) -> PoseFit:
     dtype = X.dtype
@@ -308,7 +301,7 @@ def _fit_camera(X, uv, project, camera, R0, t0, weights, in_front, options: FitO
         if project is pinhole:
             # The globally correct closed form: the default start, and the pose that a
             # converged fit from another start must not cost more than.
-            known = solve_pnp_one(X, _normalised(uv, camera), weights)
+            known = solve_pnp_one(X, normalised_coordinates(uv, camera), weights)
             if R0 is None:
                 R0, t0 = known[0], known[1] if t0 is None else t0
         R0 = so3.identity(dtype=dtype) if R0 is None else R0

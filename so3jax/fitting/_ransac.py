@@ -28,7 +28,7 @@ from .._solvers.checks import batch_shape, check_same_count, check_trailing, wor
 from .._solvers.results import RESULTS
 from ._fit import FitOptions, PoseFit, fit_camera_pose, fit_rigid
 from ._p3p import p3p_one
-from ._residuals import pinhole
+from ._residuals import normalised_coordinates, pinhole
 
 # Local optimisation rounds: refit on the inliers, rescore, refit on the new inliers.
 _REFITS = 2
@@ -159,88 +159,80 @@ def _locally_optimise(
     return eqx.tree_at(lambda f: f.result, fit, result), inliers
 
 
-def _normalise(uv: Array, camera: Array | None) -> Array:
-    if camera is None:
-        return uv
-    return (uv - camera[2:][None, :]) / camera[:2][None, :]
+def _estimate(
+    keys, data, residuals, hypothesize, refit, thr_sq, confidence, samples, max_rounds, min_inliers
+) -> RansacFit:
+    """RANSAC over a batch of problems. ``data``: arrays with the problems along axis 0
+    and the matches along axis 1; ``residuals(R, t, *data) -> (e2, ok)`` (squared
+    residuals and validity, matches last); ``hypothesize(idx, *problem) -> (R, t,
+    valid)`` the minimal-sample poses of one problem; ``refit(R, t, mask) -> PoseFit``
+    of the batch."""
+    n, dtype = data[0].shape[1], data[0].dtype
+
+    def one(key, *problem):
+        def score(R, t):
+            e2, ok = residuals(R, t, *(x[None] for x in problem))
+            cost, count, _ = _msac(e2, ok, thr_sq)
+            return cost, count
+
+        def propose(idx):
+            return hypothesize(idx, *problem)
+
+        return _search(key, propose, score, n, dtype, confidence, samples, max_rounds)
+
+    R, t, drawn = jax.vmap(one)(keys, *data)
+
+    def score_batch(R, t):
+        e2, ok = residuals(R, t, *data)
+        return _msac(e2, ok, thr_sq)
+
+    fit, inliers = _locally_optimise(R, t, score_batch, refit, min_inliers)
+    return RansacFit(fit, inliers, drawn)
 
 
 @eqx.filter_jit
 def _ransac_camera(
     keys, X, uv, camera, threshold, confidence, samples, max_rounds, min_inliers, options
 ) -> RansacFit:
-    dtype = X.dtype
-    thr_sq = threshold * threshold
-
-    def residuals(R: Array, t: Array, X: Array, uv: Array) -> tuple[Array, Array]:
+    def residuals(R: Array, t: Array, X: Array, uv: Array, xy: Array) -> tuple[Array, Array]:
         P = jnp.einsum("...ij,...nj->...ni", R, X) + t[..., None, :]
         front = P[..., 2] > 0
         P = jnp.where(front[..., None], P, jnp.ones_like(P))
         r = pinhole(P, camera) - jnp.broadcast_to(uv, P.shape[:-1] + (2,))
         return jnp.sum(r * r, axis=-1), front
 
-    def one(key, X, uv):
-        xy = _normalise(uv, camera)
-
-        def hypothesize(idx):
-            R, t, valid = jax.vmap(p3p_one)(X[idx], xy[idx])
-            return R.reshape(-1, 3, 3), t.reshape(-1, 3), valid.reshape(-1)
-
-        def score(R, t):
-            cost, count, _ = _msac(*residuals(R, t, X[None], uv[None]), thr_sq)
-            return cost, count
-
-        return _search(key, hypothesize, score, X.shape[0], dtype, confidence, samples,
-                       max_rounds)  # fmt: skip
-
-    R, t, drawn = jax.vmap(one)(keys, X, uv)
-
-    def score_batch(R, t):
-        return _msac(*residuals(R, t, X, uv), thr_sq)
+    def hypothesize(idx, X, uv, xy):
+        R, t, valid = jax.vmap(p3p_one)(X[idx], xy[idx])
+        return R.reshape(-1, 3, 3), t.reshape(-1, 3), valid.reshape(-1)
 
     def refit(R, t, mask):
-        return fit_camera_pose(X, uv, pinhole, camera, R, t, weights=mask.astype(dtype),
+        return fit_camera_pose(X, uv, pinhole, camera, R, t, weights=mask.astype(X.dtype),
                                options=options)  # fmt: skip
 
-    fit, inliers = _locally_optimise(R, t, score_batch, refit, min_inliers)
-    return RansacFit(fit, inliers, drawn)
+    data = (X, uv, normalised_coordinates(uv, camera))
+    return _estimate(keys, data, residuals, hypothesize, refit, threshold * threshold,
+                     confidence, samples, max_rounds, min_inliers)  # fmt: skip
 
 
 @eqx.filter_jit
 def _ransac_rigid(
     keys, P, Q, threshold, confidence, samples, max_rounds, min_inliers, options
 ) -> RansacFit:
-    dtype = P.dtype
-    thr_sq = threshold * threshold
-
     def residuals(R: Array, t: Array, P: Array, Q: Array) -> tuple[Array, Array]:
         r = jnp.einsum("...ij,...nj->...ni", R, P) + t[..., None, :] - Q
         e2 = jnp.sum(r * r, axis=-1)
         return e2, jnp.ones(e2.shape, bool)
 
-    def one(key, P, Q):
-        def hypothesize(idx):
-            _, R, t = so3.umeyama(Q[idx], P[idx], with_scale=False)
-            valid = jnp.all(jnp.isfinite(R), axis=(-2, -1)) & jnp.all(jnp.isfinite(t), axis=-1)
-            return R, t, valid
-
-        def score(R, t):
-            cost, count, _ = _msac(*residuals(R, t, P[None], Q[None]), thr_sq)
-            return cost, count
-
-        return _search(key, hypothesize, score, P.shape[0], dtype, confidence, samples,
-                       max_rounds)  # fmt: skip
-
-    R, t, drawn = jax.vmap(one)(keys, P, Q)
-
-    def score_batch(R, t):
-        return _msac(*residuals(R, t, P, Q), thr_sq)
+    def hypothesize(idx, P, Q):
+        _, R, t = so3.umeyama(Q[idx], P[idx], with_scale=False)
+        valid = jnp.all(jnp.isfinite(R), axis=(-2, -1)) & jnp.all(jnp.isfinite(t), axis=-1)
+        return R, t, valid
 
     def refit(R, t, mask):
-        return fit_rigid(P, Q, R, t, weights=mask.astype(dtype), options=options)
+        return fit_rigid(P, Q, R, t, weights=mask.astype(P.dtype), options=options)
 
-    fit, inliers = _locally_optimise(R, t, score_batch, refit, min_inliers)
-    return RansacFit(fit, inliers, drawn)
+    return _estimate(keys, (P, Q), residuals, hypothesize, refit, threshold * threshold,
+                     confidence, samples, max_rounds, min_inliers)  # fmt: skip
 
 
 def _flatten(batch: tuple[int, ...], *arrays: Array) -> list[Array]:

@@ -52,6 +52,16 @@ def pinhole(P: Array, intrinsics: Array | None = None) -> Array:
     )
 
 
+def normalised_coordinates(uv: Array, intrinsics: Array | None) -> Array:
+    """The inverse of ``pinhole``'s intrinsics: ((u - cx) / fx, (v - cy) / fy), shape
+    (..., 2); None: uv unchanged."""
+    if intrinsics is None:
+        return uv
+    intrinsics = jnp.asarray(intrinsics, uv.dtype)
+    offset = jnp.broadcast_to(intrinsics[2:], uv.shape)
+    return (uv - offset) / jnp.broadcast_to(intrinsics[:2], uv.shape)
+
+
 def pinhole_in_front(P: Array) -> Array:
     """Cheirality of ``pinhole``: z > 0. Shape (..., 3) -> (...).
 
