@@ -335,13 +335,17 @@ def main() -> None:
     parser.add_argument("--case", nargs=4, help=argparse.SUPPRESS)
     parser.add_argument("--graphs", nargs="*", metavar="KIND:NODES:OUTLIERS",
                         help="only these graph cases (e.g. rgg:100000:0.2), no sphere2500")
+    parser.add_argument("--sphere2500", action="store_true",
+                        help="with --graphs: run sphere2500 too")
     args = parser.parse_args()
     if args.case:
         kind, size, outliers, method = args.case
         print(json.dumps(run_case(kind, int(size), float(outliers), method)))
         return
     print(f"so3jax averaging benchmark, {os.cpu_count()} CPUs, jax {jax.__version__}")
-    results = {} if args.graphs else {"sphere2500": sphere2500(run_shonan=not args.quick)}
+    results = {}
+    if args.sphere2500 or not args.graphs:
+        results["sphere2500"] = sphere2500(run_shonan=not args.quick)
     methods = ["so3jax", "l1_irls", "l1_gm", "gtsam_chordal", "oracle"]
     if args.quick:
         cases = [("rgg", 1000, 0.2)]

@@ -115,10 +115,21 @@ def _horn_quaternion(M: Array) -> Array:
     return jnp.stack(q, axis=-1)
 
 
+def _unit_scale(M: Array) -> Array:
+    """M divided by its largest |entry| (zero M unchanged; Inf or NaN give NaN): the
+    closed form's quartic and cubic terms neither overflow nor underflow, and the
+    answer does not depend on a positive scale. Two divisions by sqrt(top): XLA turns
+    a division into a product with the reciprocal, which flushes to zero (a denormal)
+    for top above 2^126 in float32."""
+    root = jnp.sqrt(jnp.max(jnp.abs(M), axis=(-1, -2), keepdims=True))
+    root = jnp.where(root == 0, 1, root)
+    return M / root / root
+
+
 @jax.custom_jvp
 def project_raw(M: Array) -> Array:
     """argmax over rotations R of tr(R^T M), for M of shape (..., 3, 3)."""
-    return to_matrix_raw(_horn_quaternion(M))
+    return to_matrix_raw(_horn_quaternion(_unit_scale(M)))
 
 
 @project_raw.defjvp
@@ -128,6 +139,11 @@ def _project_jvp(primals, tangents):
     # eigenvalues s_i + s_j, so the derivative is finite at rotations (all s = 1) and
     # singular only where the problem is (s_2 + det s_3 = 0).
     (M,), (dM,) = primals, tangents
+    # R(M) = R(M / c) for c > 0, so dR(M)[dM] = dR(M / c)[dM / c]: with c the largest
+    # |entry| the products below stay in range.
+    root = jnp.sqrt(jnp.max(jnp.abs(M), axis=(-1, -2), keepdims=True))
+    root = jnp.where(root == 0, 1, root)
+    M, dM = M / root / root, dM / root / root
     R = project_raw(M)
     Rt = jnp.swapaxes(R, -1, -2)
     S = Rt @ M
@@ -135,7 +151,8 @@ def _project_jvp(primals, tangents):
     X = Rt @ dM
     B = X - jnp.swapaxes(X, -1, -2)
     rhs = jnp.stack([B[..., 2, 1], B[..., 0, 2], B[..., 1, 0]], axis=-1)
-    T = jnp.trace(S, axis1=-2, axis2=-1)[..., None, None] * jnp.eye(3, dtype=M.dtype) - S
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=M.dtype), S.shape)
+    T = jnp.trace(S, axis1=-2, axis2=-1)[..., None, None] * eye - S
     # T is symmetric: T^-1 = adj(T) / det(T), adj(T) from the cross products of its rows.
     t0, t1, t2 = T[..., 0, :], T[..., 1, :], T[..., 2, :]
     adj = jnp.stack([jnp.cross(t1, t2), jnp.cross(t2, t0), jnp.cross(t0, t1)], axis=-1)

@@ -38,6 +38,26 @@ def _gauge_free_error(R, R_true) -> np.ndarray:
     return Rotation.from_matrix(rel.reshape(-1, 3, 3)).magnitude().reshape(rel.shape[:-2])
 
 
+@pytest.mark.parametrize("size", [1, 2, 3, 10, 1001])
+def test_masked_median_equals_numpy(dtype, size):
+    """The bisection median of the noise estimate against np.median: odd and even
+    counts, ties, constant values, everything masked (NaN)."""
+    from so3jax.averaging._irls import masked_median
+
+    rng = np.random.default_rng(size)
+    for trial in range(4):
+        values = rng.gamma(2.0, size=size)
+        values = {1: np.round(values, 1), 2: np.full(size, 0.3)}.get(trial, values)
+        mask = rng.uniform(size=size) < (0.7 if trial < 3 else 0.0)
+        values = values.astype(dtype)
+        got = float(masked_median(jnp.asarray(values), jnp.asarray(mask)))
+        if not mask.any():
+            assert np.isnan(got)
+            continue
+        want = np.median(values[mask].astype(np.float64))
+        assert abs(got - want) <= 2 * np.finfo(dtype).eps * want, (trial, got, want)
+
+
 # ---------------------------------------------------------------------------
 # Residuals and their Jacobians
 # ---------------------------------------------------------------------------

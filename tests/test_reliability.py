@@ -150,6 +150,25 @@ def test_extraction_is_blind_to_a_positive_scale(dtype, tol):
         )
 
 
+def test_project_is_blind_to_scale_over_the_floating_range(dtype, tol):
+    """project(c M) = project(M) for c from 1e-30 to 1e30 (float32) and 1e-300 to 1e300
+    (float64), value and derivative: scipy's SVD polar factor in float64 is the oracle.
+    The closed form's quartic terms underflow without rescaling (the chordal relaxation
+    of a large view graph produces such tiny matrices far from its anchor)."""
+    M = random_rotations(50, seed=8) + 0.3 * np.random.default_rng(9).normal(size=(50, 3, 3))
+    U, _, Vt = np.linalg.svd(M)
+    U[:, :, -1] *= np.sign(np.linalg.det(U @ Vt))[:, None]
+    polar = U @ Vt
+    tangent = np.random.default_rng(10).normal(size=M.shape)
+    _, dR_unit = jax.jvp(so3.project, (jnp.asarray(M),), (jnp.asarray(tangent),))
+    exponent = 30 if dtype == np.float32 else 300
+    for c in [10.0**-exponent, 10.0 ** (-exponent // 2), 10.0 ** (exponent // 2), 10.0**exponent]:
+        R, dR = jax.jvp(so3.project, (jnp.asarray(c * M, dtype),), (jnp.asarray(tangent, dtype),))
+        assert rotation_angle_error(as_np64(R), polar).max() < 8 * tol, c
+        # d project(c M)[dM] = d project(M)[dM / c].
+        np.testing.assert_allclose(as_np64(dR) * c, np.asarray(dR_unit), atol=50 * tol, rtol=0)
+
+
 def test_extraction_of_a_nearly_orthogonal_matrix_is_near_the_nearest_rotation():
     """M = R + delta E: the extracted rotation is within O(delta) of project(M)."""
     R = random_rotations(500, seed=4)

@@ -65,6 +65,31 @@ def chain_factor(theta: Array, cost: str) -> Array:
     return jnp.sinc(theta / jnp.pi)
 
 
+def masked_median(values: Array, mask: Array, steps: int = 40) -> Array:
+    """Median of ``values[mask]`` (NaN when the mask is empty), without a sort.
+
+    A sort of m values costs far more than the few dozen passes over them of a bisection
+    on the value range: each order statistic k is bracketed by count(v <= t) >= k, then
+    snapped to the largest value at or below the bracket's top (exact once the bracket
+    is narrower than the gap between neighbouring values)."""
+    count = jnp.sum(mask, dtype=jnp.int32)
+    ranks = jnp.stack([(count + 1) // 2, count // 2 + 1])  # the two middle ones, 1-based
+    low = jnp.min(jnp.where(mask, values, jnp.inf))
+    high = jnp.max(jnp.where(mask, values, -jnp.inf))
+
+    def halve(_, bracket):
+        lo, hi = bracket
+        mid = lo + (hi - lo) / 2
+        enough = jnp.sum(mask[:, None] & (values[:, None] <= mid[None, :]), axis=0) >= ranks
+        return jnp.where(enough, lo, mid), jnp.where(enough, mid, hi)
+
+    start = (jnp.full(2, low, values.dtype), jnp.full(2, high, values.dtype))
+    _, hi = jax.lax.fori_loop(0, steps, halve, start)
+    below = mask[:, None] & (values[:, None] <= hi[None, :])
+    order_stats = jnp.max(jnp.where(below, values[:, None], -jnp.inf), axis=0)
+    return jnp.where(count > 0, jnp.mean(order_stats), jnp.nan)
+
+
 def noise_level(theta: Array, active: Array) -> Array:
     """sigma (radians per axis) of the inlier residual angles of the active edges.
 
@@ -73,7 +98,7 @@ def noise_level(theta: Array, active: Array) -> Array:
     underestimates sigma when the noise varies from edge to edge (pose graphs whose
     odometry is tighter than their loop closures), the trimmed rms follows the bulk of
     the residuals and still leaves out outliers far beyond it."""
-    median = jnp.nanmedian(jnp.where(active, theta, jnp.nan))
+    median = masked_median(theta, active & ~jnp.isnan(theta))
     sigma = jnp.where(jnp.isfinite(median), median / MEDIAN_CHI3, 0.0)
     for _ in range(TRIM_STEPS):
         inside = active & (theta < TRIM * sigma)
@@ -98,6 +123,7 @@ class Schedule(NamedTuple):
 
 class LoopState(NamedTuple):
     R: Array
+    r: Array  # the edge residuals at R
     k: Array
     stage: Array  # 0: L1, 1: the loss, 2: least squares on the inliers
     inliers: Array
@@ -123,11 +149,12 @@ def reweighted_gauss_newton(
     base: Array,
     labels: Array,
     schedule: Schedule,
-    solve: Callable[[Array, Array], tuple[Array, Array, Array]],
+    solve: Callable[[Array, Array, Array], tuple[Array, Array, Array]],
 ) -> LoopState:
     """Run the loop from R (see the module docstring); ``labels`` are the components'
-    anchors (``component_labels``); ``solve(w, b)`` returns (x, converged, iterations)
-    for the (grounded, damped) Laplacian system L_w x = b."""
+    anchors (``component_labels``); ``solve(w, b, refitting)`` returns (x, converged,
+    iterations) for the (grounded, damped) Laplacian system L_w x = b, ``refitting``
+    true in the least-squares refit."""
     n, dtype = R.shape[0], R.dtype
     i, j = edges[:, 0], edges[:, 1]
     active = base > 0
@@ -141,8 +168,7 @@ def reweighted_gauss_newton(
             return jnp.asarray(schedule.scale, dtype)
         return jnp.maximum(SCALE_PER_SIGMA * noise_level(theta, active), floor)
 
-    def objective(R, scale, stage, inliers):
-        theta = _angles(edge_residuals(R, edges, R_rel))
+    def objective(theta, scale, stage, inliers):
         s = squared_norm(theta, schedule.cost)
         robust_cost = jnp.sum(base * loss_at(schedule, scale).rho(s))
         return jnp.where(stage == 2, jnp.sum(jnp.where(inliers, base * s, 0)), robust_cost)
@@ -151,15 +177,18 @@ def reweighted_gauss_newton(
         return (state.k < schedule.max_iterations) & ~state.done
 
     def body(state: LoopState) -> LoopState:
-        r = edge_residuals(state.R, edges, R_rel)
+        r = state.r
         theta = _angles(r)
         s = squared_norm(theta, schedule.cost)
         if schedule.scale is None:
             # Re-estimated while annealing (and at the first settled iteration), then
             # frozen: a scale that keeps following the residuals moves the fixed point.
             factor = ANNEAL_START * ANNEAL_RATE ** (state.k - l1_iterations).astype(dtype)
-            fresh = target_scale(theta) * jnp.maximum(factor, 1.0)
-            scale = jnp.where(factor > ANNEAL_RATE, fresh, state.scale)
+            scale = jax.lax.cond(
+                factor > ANNEAL_RATE,
+                lambda: target_scale(theta) * jnp.maximum(factor, 1.0),
+                lambda: state.scale,
+            )
             settled = factor <= 1
         else:
             scale = jnp.asarray(schedule.scale, dtype)
@@ -171,8 +200,10 @@ def reweighted_gauss_newton(
         g = jax.ops.segment_sum(flow, i, num_segments=n) - jax.ops.segment_sum(
             flow, j, num_segments=n
         )
-        x, ok, used = solve(w, -g)
+        x, ok, used = solve(w, -g, state.stage == 2)
         R_new = so3.lplus(state.R, x)
+        r_new = edge_residuals(R_new, edges, R_rel)
+        theta_new = _angles(r_new)
         moves = _angles(x - x[labels])
         rms = jnp.sqrt(jnp.mean(moves * moves))
         peak = jnp.max(moves)
@@ -191,9 +222,12 @@ def reweighted_gauss_newton(
             # comes back once the fit no longer ignores it; the loop ends on a fit whose
             # own residuals confirm its inlier set.
             start_refit = robust_settled & still(REFIT_AT)
-            theta_new = _angles(edge_residuals(R_new, edges, R_rel))
-            new_inliers = active & (theta_new < OUTLIER_SIGMAS * noise_level(theta_new, active))
             refitting = start_refit | (stage == 2)
+            new_inliers = jax.lax.cond(
+                refitting,
+                lambda: active & (theta_new < OUTLIER_SIGMAS * noise_level(theta_new, active)),
+                lambda: inliers,
+            )
             done = done & jnp.all(new_inliers == inliers)
             # Few edges flagged: start the refit from all of them (least squares), so
             # that a clean graph ends at its least-squares solution; the re-choosing
@@ -205,9 +239,10 @@ def reweighted_gauss_newton(
         else:
             done = done | (robust_settled & still(schedule.tol))
         stage = jnp.where(leave_l1, 1, stage)
-        history = state.history.at[state.k + 1].set(objective(R_new, scale, stage, inliers))
+        history = state.history.at[state.k + 1].set(objective(theta_new, scale, stage, inliers))
         return LoopState(
             R=R_new,
+            r=r_new,
             k=state.k + 1,
             stage=stage,
             inliers=inliers,
@@ -218,17 +253,19 @@ def reweighted_gauss_newton(
             scale=scale,
         )
 
-    theta0 = _angles(edge_residuals(R, edges, R_rel))
+    r0 = edge_residuals(R, edges, R_rel)
+    theta0 = _angles(r0)
     scale0 = target_scale(theta0)
     stage0 = jnp.array((0 if l1_iterations else 1) if robust else 2, jnp.int32)
     history = jnp.full(schedule.max_iterations + 1, jnp.nan, dtype)
     state = LoopState(
         R=R,
+        r=r0,
         k=jnp.array(0, jnp.int32),
         stage=stage0,
         inliers=active,
         done=jnp.array(False),
-        history=history.at[0].set(objective(R, scale0, stage0, active)),
+        history=history.at[0].set(objective(theta0, scale0, stage0, active)),
         solves_ok=jnp.array(True),
         linear_steps=jnp.array(0, jnp.int32),
         scale=scale0,

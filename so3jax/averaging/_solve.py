@@ -66,6 +66,7 @@ from ._irls import (
     Schedule,
     chain_factor,
     loss_at,
+    masked_median,
     noise_level,
     reweighted_gauss_newton,
     squared_norm,
@@ -81,6 +82,8 @@ DIRECT_MAX_SIZE = 300
 # Damping of the Gauss-Newton steps at nodes whose robust weights have fallen below
 # FLOATING of their prior weights, per unit of prior weighted degree.
 DAMPING, FLOATING = 0.1, 0.25
+# Relative residual of the CG solves of the Gauss-Newton steps (default options).
+STEP_RTOL = 1e-3
 # Third nodes tried per edge when looking for triangles.
 TRIANGLE_SAMPLES = 8
 # Least prior weight of an edge: exp(-x^2) underflows in float32 (to exactly 0), which
@@ -114,8 +117,10 @@ class AveragingOptions(eqx.Module):
             whose reweighting converges linearly.
         linear_solver: ``"direct"`` (dense Cholesky), ``"cg"`` (conjugate gradients,
             matrix-free) or ``"auto"`` (direct up to 300 nodes).
-        cg_rtol: relative residual of each CG solve; None: 1e-10 (float64), 1e-5 (float32,
-            a few hundred eps: a tighter test can stall on rounding).
+        cg_rtol: relative residual of each CG solve; None: the initialisation to 1e-10
+            (float64) or 1e-5 (float32, a few hundred eps: a tighter test can stall on
+            rounding), the Gauss-Newton steps to 1e-3 (inexact Newton: the loop's
+            convergence test on the moves, and its fixed point, are unchanged).
         cg_max_steps: CG iterations per solve at most.
     """
 
@@ -219,7 +224,7 @@ def _cycle_prior(edges: Array, R_rel: Array, active: Array, num_nodes: int) -> A
         valid=triangles.valid & active[:, None] & active[triangles.near] & active[triangles.far]
     )
     score, has = cemp_scores(R_rel, triangles)
-    typical = jnp.nanmedian(jnp.where(has, score, jnp.nan))
+    typical = masked_median(score, has & ~jnp.isnan(score))
     typical = jnp.where(jnp.isfinite(typical) & (typical > 0), typical, 1.0)
     prior = jnp.maximum(jnp.exp(-((score / (3 * typical)) ** 2)), PRIOR_FLOOR)
     return jnp.where(has, prior, 1.0).astype(R_rel.dtype)
@@ -236,6 +241,9 @@ def _average(edges, R_rel, weights, R_init, hierarchy, num_nodes: int, options: 
     else:
         tol = 1e-5 if single else 1e-6
     cg_rtol = (1e-5 if single else 1e-10) if options.cg_rtol is None else options.cg_rtol
+    # Inexact Gauss-Newton: a step solved to relative residual eta adds about eta to the
+    # loop's linear convergence rate and leaves its fixed point alone.
+    step_rtol = max(cg_rtol, STEP_RTOL) if options.cg_rtol is None else cg_rtol
     eye = jnp.eye(3, dtype=dtype)
 
     # Traced indices cannot be checked at trace time: an edge outside [0, n) would be
@@ -278,11 +286,16 @@ def _average(edges, R_rel, weights, R_init, hierarchy, num_nodes: int, options: 
     # Levenberg damping of the nodes whose edges the loss nearly all discounts (mostly
     # outliers): it leaves the fixed point alone, keeps them from wandering between
     # iterations, and spares the well-determined nodes, whose long-range (smooth) errors
-    # damping everywhere would slow down.
-    def solve(w, b):
+    # damping everywhere would slow down. In the refit (least squares, fixed inliers)
+    # only nodes without an inlier edge are damped (to stay put): damping a node with
+    # few inliers would turn Gauss-Newton's fast convergence into a slow linear one.
+    def solve(w, b, refitting):
         weighted = weighted_degree(edges, w, n)
-        shift = ground + jnp.where(weighted < FLOATING * degree, DAMPING * degree, 0)
-        return solve_laplacian(edges, w, shift, b, method, cg_rtol, options.cg_max_steps, hierarchy)
+        floating = jnp.where(refitting, weighted <= 0, weighted < FLOATING * degree)
+        shift = ground + jnp.where(floating, DAMPING * degree, 0)
+        return solve_laplacian(
+            edges, w, shift, b, method, step_rtol, options.cg_max_steps, hierarchy
+        )
 
     schedule = Schedule(
         cost=options.cost,
