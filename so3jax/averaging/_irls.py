@@ -6,7 +6,10 @@ step: (L_w + G) x = -g with the exact gradient g (see ``_residuals``), R <- exp(
 
 With a robust loss the iterations run in three stages:
 
-0. the L1 loss (the start of Chatterjee and Govindu's L1-IRLS, safe from any start);
+0. the L1 loss (Chatterjee and Govindu's L1-IRLS, safe from any start), until an
+   iteration moves the rotations by less than a tenth of the noise level sigma (rms;
+   at most ``l1_iterations``): on view graphs with a long, weakly tied band of cameras
+   a few L1 iterations leave parts of it where the redescending loss then keeps them;
 1. the chosen loss. When its scale is not given it follows the data: the noise level
    sigma is estimated from the residual angles (``noise_level``), the target scale is
    6 sigma, and the scale starts at 4 times the target and shrinks by 0.7 per iteration
@@ -44,6 +47,8 @@ SCALE_PER_SIGMA = 6.0
 # The refit starts when the robust stage moves less than this (radians rms), and keeps
 # the edges whose error is below OUTLIER_SIGMAS sigma.
 REFIT_AT, OUTLIER_SIGMAS = 1e-3, 7.0
+# The L1 stage ends when it moves less than this many sigmas (rms), or at its cap.
+L1_SETTLED = 0.1
 # A refit that finds at least this share of inliers starts from all the edges.
 CLEAN_SHARE = 0.98
 TRIM, TRIM_STEPS = 5.0, 3
@@ -125,6 +130,7 @@ class LoopState(NamedTuple):
     R: Array
     r: Array  # the edge residuals at R
     k: Array
+    robust_k: Array  # iterations of stage 1 so far (the annealing clock)
     stage: Array  # 0: L1, 1: the loss, 2: least squares on the inliers
     inliers: Array
     done: Array
@@ -152,9 +158,9 @@ def reweighted_gauss_newton(
     solve: Callable[[Array, Array, Array], tuple[Array, Array, Array]],
 ) -> LoopState:
     """Run the loop from R (see the module docstring); ``labels`` are the components'
-    anchors (``component_labels``); ``solve(w, b, refitting)`` returns (x, converged,
-    iterations) for the (grounded, damped) Laplacian system L_w x = b, ``refitting``
-    true in the least-squares refit."""
+    anchors (``component_labels``); ``solve(w, b, undamped)`` returns (x, converged,
+    iterations) for the (grounded, damped) Laplacian system L_w x = b, ``undamped``
+    true outside the redescending stage (only weightless nodes damped)."""
     n, dtype = R.shape[0], R.dtype
     i, j = edges[:, 0], edges[:, 1]
     active = base > 0
@@ -183,7 +189,7 @@ def reweighted_gauss_newton(
         if schedule.scale is None:
             # Re-estimated while annealing (and at the first settled iteration), then
             # frozen: a scale that keeps following the residuals moves the fixed point.
-            factor = ANNEAL_START * ANNEAL_RATE ** (state.k - l1_iterations).astype(dtype)
+            factor = ANNEAL_START * ANNEAL_RATE ** state.robust_k.astype(dtype)
             scale = jax.lax.cond(
                 factor > ANNEAL_RATE,
                 lambda: target_scale(theta) * jnp.maximum(factor, 1.0),
@@ -200,7 +206,7 @@ def reweighted_gauss_newton(
         g = jax.ops.segment_sum(flow, i, num_segments=n) - jax.ops.segment_sum(
             flow, j, num_segments=n
         )
-        x, ok, used = solve(w, -g, state.stage == 2)
+        x, ok, used = solve(w, -g, state.stage != 1)
         R_new = so3.lplus(state.R, x)
         r_new = edge_residuals(R_new, edges, R_rel)
         theta_new = _angles(r_new)
@@ -214,7 +220,12 @@ def reweighted_gauss_newton(
         stage, inliers = state.stage, state.inliers
         done = (stage == 2) & still(schedule.tol)
         # Stage changes.
-        leave_l1 = (stage == 0) & (state.k + 1 >= l1_iterations)
+        # The L1 stage has done its part once it moves less than a tenth of the noise:
+        # the loss's scale (6 sigma) is then far above what is left to correct.
+        l1_tol = jax.lax.cond(
+            stage == 0, lambda: L1_SETTLED * noise_level(theta_new, active), lambda: 0.0 * rms
+        )
+        leave_l1 = (stage == 0) & ((state.k + 1 >= l1_iterations) | still(l1_tol))
         robust_settled = (stage == 1) & settled
         if schedule.refit and robust:
             # The inliers are re-chosen at every refit iteration, from the residuals of
@@ -244,6 +255,7 @@ def reweighted_gauss_newton(
             R=R_new,
             r=r_new,
             k=state.k + 1,
+            robust_k=state.robust_k + (state.stage == 1),
             stage=stage,
             inliers=inliers,
             done=done | ~jnp.isfinite(rms),
@@ -262,6 +274,7 @@ def reweighted_gauss_newton(
         R=R,
         r=r0,
         k=jnp.array(0, jnp.int32),
+        robust_k=jnp.array(0, jnp.int32),
         stage=stage0,
         inliers=active,
         done=jnp.array(False),

@@ -103,7 +103,9 @@ class AveragingOptions(eqx.Module):
         loss_scale: the loss's scale c in radians; None (default): 6 sigma, with sigma
             estimated from the residuals every iteration and the scale annealed from
             4 times that (see ``_irls``).
-        l1_iterations: with a loss, iterations of the L1 loss first (0: none).
+        l1_iterations: with a loss, iterations of the L1 loss first, at most (0: none);
+            the L1 stage ends earlier once an iteration moves the rotations by less
+            than a tenth of the estimated noise level (rms).
         l1_scale: the L1 loss's smoothing scale, radians (pseudo-Huber below it).
         cycle_weights: with a loss, weight the initialisation by cycle consistency.
         refit: with a loss, finish with least squares on the edges within 7 sigma
@@ -127,7 +129,7 @@ class AveragingOptions(eqx.Module):
     cost: Literal["geodesic", "chordal"] = eqx.field(static=True, default="geodesic")
     loss: LossKind = eqx.field(static=True, default="geman_mcclure")
     loss_scale: float | None = None
-    l1_iterations: int = eqx.field(static=True, default=5)
+    l1_iterations: int = eqx.field(static=True, default=50)
     l1_scale: float = 1e-3
     cycle_weights: bool = eqx.field(static=True, default=True)
     refit: bool = eqx.field(static=True, default=True)
@@ -286,12 +288,13 @@ def _average(edges, R_rel, weights, R_init, hierarchy, num_nodes: int, options: 
     # Levenberg damping of the nodes whose edges the loss nearly all discounts (mostly
     # outliers): it leaves the fixed point alone, keeps them from wandering between
     # iterations, and spares the well-determined nodes, whose long-range (smooth) errors
-    # damping everywhere would slow down. In the refit (least squares, fixed inliers)
-    # only nodes without an inlier edge are damped (to stay put): damping a node with
-    # few inliers would turn Gauss-Newton's fast convergence into a slow linear one.
-    def solve(w, b, refitting):
+    # damping everywhere would slow down. Only in the redescending stage: in the L1
+    # stage (whose weights c / |r| are far below 1 everywhere) and the refit (least
+    # squares, fixed inliers) only nodes without any weight are damped (to stay put);
+    # damping more turns their convergence into a slow linear one.
+    def solve(w, b, undamped):
         weighted = weighted_degree(edges, w, n)
-        floating = jnp.where(refitting, weighted <= 0, weighted < FLOATING * degree)
+        floating = jnp.where(undamped, weighted <= 0, weighted < FLOATING * degree)
         shift = ground + jnp.where(floating, DAMPING * degree, 0)
         return solve_laplacian(
             edges, w, shift, b, method, step_rtol, options.cg_max_steps, hierarchy
