@@ -255,7 +255,7 @@ def reweighted_gauss_newton(
             R=R_new,
             r=r_new,
             k=state.k + 1,
-            robust_k=state.robust_k + (state.stage == 1),
+            robust_k=state.robust_k + (state.stage == 1).astype(jnp.int32),
             stage=stage,
             inliers=inliers,
             done=done | ~jnp.isfinite(rms),
