@@ -115,21 +115,21 @@ def _horn_quaternion(M: Array) -> Array:
     return jnp.stack(q, axis=-1)
 
 
-def _unit_scale(M: Array) -> Array:
-    """M divided by its largest |entry| (zero M unchanged; Inf or NaN give NaN): the
-    closed form's quartic and cubic terms neither overflow nor underflow, and the
-    answer does not depend on a positive scale. Two divisions by sqrt(top): XLA turns
-    a division into a product with the reciprocal, which flushes to zero (a denormal)
-    for top above 2^126 in float32."""
+def _unit_scale(M: Array, *others: Array) -> tuple[Array, ...]:
+    """M (and ``others``) divided by M's largest |entry| (zero M unchanged; Inf or NaN
+    give NaN): the closed form's quartic and cubic terms neither overflow nor
+    underflow, and the answer does not depend on a positive scale. Two divisions by
+    sqrt(top): XLA turns a division into a product with the reciprocal, which flushes
+    to zero (a denormal) for top above 2^126 in float32."""
     root = jnp.sqrt(jnp.max(jnp.abs(M), axis=(-1, -2), keepdims=True))
     root = jnp.where(root == 0, 1, root)
-    return M / root / root
+    return tuple(X / root / root for X in (M, *others))
 
 
 @jax.custom_jvp
 def project_raw(M: Array) -> Array:
     """argmax over rotations R of tr(R^T M), for M of shape (..., 3, 3)."""
-    return to_matrix_raw(_horn_quaternion(_unit_scale(M)))
+    return to_matrix_raw(_horn_quaternion(*_unit_scale(M)))
 
 
 @project_raw.defjvp
@@ -141,9 +141,7 @@ def _project_jvp(primals, tangents):
     (M,), (dM,) = primals, tangents
     # R(M) = R(M / c) for c > 0, so dR(M)[dM] = dR(M / c)[dM / c]: with c the largest
     # |entry| the products below stay in range.
-    root = jnp.sqrt(jnp.max(jnp.abs(M), axis=(-1, -2), keepdims=True))
-    root = jnp.where(root == 0, 1, root)
-    M, dM = M / root / root, dM / root / root
+    M, dM = _unit_scale(M, dM)
     R = project_raw(M)
     Rt = jnp.swapaxes(R, -1, -2)
     S = Rt @ M

@@ -56,6 +56,10 @@ def test_masked_median_equals_numpy(dtype, size):
             continue
         want = np.median(values[mask].astype(np.float64))
         assert abs(got - want) <= 2 * np.finfo(dtype).eps * want, (trial, got, want)
+        # NaN values are left out, as by np.nanmedian.
+        padded = np.append(values, np.array(np.nan, dtype))
+        got_nan = float(masked_median(jnp.asarray(padded), jnp.asarray(np.append(mask, True))))
+        assert got_nan == got
 
 
 # ---------------------------------------------------------------------------

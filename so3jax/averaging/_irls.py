@@ -71,12 +71,13 @@ def chain_factor(theta: Array, cost: str) -> Array:
 
 
 def masked_median(values: Array, mask: Array, steps: int = 40) -> Array:
-    """Median of ``values[mask]`` (NaN when the mask is empty), without a sort.
+    """Median of the non-NaN ``values[mask]`` (NaN when there are none), without a sort.
 
     A sort of m values costs far more than the few dozen passes over them of a bisection
     on the value range: each order statistic k is bracketed by count(v <= t) >= k, then
     snapped to the largest value at or below the bracket's top (exact once the bracket
     is narrower than the gap between neighbouring values)."""
+    mask = mask & ~jnp.isnan(values)
     count = jnp.sum(mask, dtype=jnp.int32)
     ranks = jnp.stack([(count + 1) // 2, count // 2 + 1])  # the two middle ones, 1-based
     low = jnp.min(jnp.where(mask, values, jnp.inf))
@@ -103,7 +104,7 @@ def noise_level(theta: Array, active: Array) -> Array:
     underestimates sigma when the noise varies from edge to edge (pose graphs whose
     odometry is tighter than their loop closures), the trimmed rms follows the bulk of
     the residuals and still leaves out outliers far beyond it."""
-    median = masked_median(theta, active & ~jnp.isnan(theta))
+    median = masked_median(theta, active)
     sigma = jnp.where(jnp.isfinite(median), median / MEDIAN_CHI3, 0.0)
     for _ in range(TRIM_STEPS):
         inside = active & (theta < TRIM * sigma)
@@ -223,7 +224,9 @@ def reweighted_gauss_newton(
         # The L1 stage has done its part once it moves less than a tenth of the noise:
         # the loss's scale (6 sigma) is then far above what is left to correct.
         l1_tol = jax.lax.cond(
-            stage == 0, lambda: L1_SETTLED * noise_level(theta_new, active), lambda: 0.0 * rms
+            stage == 0,
+            lambda: L1_SETTLED * noise_level(theta_new, active),
+            lambda: jnp.zeros_like(rms),
         )
         leave_l1 = (stage == 0) & ((state.k + 1 >= l1_iterations) | still(l1_tol))
         robust_settled = (stage == 1) & settled

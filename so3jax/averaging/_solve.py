@@ -226,7 +226,7 @@ def _cycle_prior(edges: Array, R_rel: Array, active: Array, num_nodes: int) -> A
         valid=triangles.valid & active[:, None] & active[triangles.near] & active[triangles.far]
     )
     score, has = cemp_scores(R_rel, triangles)
-    typical = masked_median(score, has & ~jnp.isnan(score))
+    typical = masked_median(score, has)
     typical = jnp.where(jnp.isfinite(typical) & (typical > 0), typical, 1.0)
     prior = jnp.maximum(jnp.exp(-((score / (3 * typical)) ** 2)), PRIOR_FLOOR)
     return jnp.where(has, prior, 1.0).astype(R_rel.dtype)
@@ -245,7 +245,7 @@ def _average(edges, R_rel, weights, R_init, hierarchy, num_nodes: int, options: 
     cg_rtol = (1e-5 if single else 1e-10) if options.cg_rtol is None else options.cg_rtol
     # Inexact Gauss-Newton: a step solved to relative residual eta adds about eta to the
     # loop's linear convergence rate and leaves its fixed point alone.
-    step_rtol = max(cg_rtol, STEP_RTOL) if options.cg_rtol is None else cg_rtol
+    step_rtol = STEP_RTOL if options.cg_rtol is None else options.cg_rtol
     eye = jnp.eye(3, dtype=dtype)
 
     # Traced indices cannot be checked at trace time: an edge outside [0, n) would be
