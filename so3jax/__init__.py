@@ -11,7 +11,6 @@ from . import quat as quat
 from ._align import align_vectors as align_vectors
 from ._align import align_vectors_rmsd as align_vectors_rmsd
 from ._align import umeyama as umeyama
-from ._groups import reduce as reduce
 from ._groups import rotation_group as rotation_group
 from ._interop import from_jaxlie as from_jaxlie
 from ._interop import from_scipy as from_scipy
@@ -22,6 +21,7 @@ from ._interp import rotation_spline as rotation_spline
 from ._mean import chordal_mean as chordal_mean
 from ._mean import geodesic_mean as geodesic_mean
 from ._mean import geodesic_median as geodesic_median
+from ._reduce import reduce as reduce
 from ._sixd import from_6d as from_6d
 from ._sixd import to_6d as to_6d
 from ._skew import hat as hat

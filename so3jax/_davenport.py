@@ -34,7 +34,7 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
-from ._euler import _LOCK_RTOL_ULPS, _atan2_pi, _product
+from ._euler import _LOCK_RTOL_ULPS, _atan2_pi
 from ._numerics import (
     check_shape,
     compute_dtype,
@@ -44,8 +44,9 @@ from ._numerics import (
     prepare,
     safe_sqrt,
 )
-from ._quat import from_matrix_unnormalized_raw as quat_from_matrix_raw
-from ._quat import to_matrix_raw as quat_to_matrix_raw
+from ._quat_raw import from_matrix_unnormalized_raw as quat_from_matrix_raw
+from ._quat_raw import hamilton
+from ._quat_raw import to_matrix_raw as quat_to_matrix_raw
 from ._trig import atan2, sinc_cos
 from ._typing import Bool, Float, Real
 
@@ -179,7 +180,7 @@ def to_matrix_raw(angles: Array, rows: list[list[Scalar]], extrinsic: bool) -> A
         factors.append([c] + [None if z else e * hs for e, z in zip(rows[k], skip, strict=True)])
     if extrinsic:
         factors = factors[::-1]
-    q = _product(_product(factors[0], factors[1]), factors[2])
+    q = hamilton(hamilton(factors[0], factors[1]), factors[2])
     zero = jnp.zeros_like(angles[..., 0])
     return quat_to_matrix_raw(jnp.stack([zero if e is None else e for e in q], axis=-1))
 

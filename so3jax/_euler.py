@@ -35,8 +35,9 @@ from ._numerics import (
     prepare,
     safe_sqrt,
 )
-from ._quat import from_matrix_unnormalized_raw as quat_from_matrix_raw
-from ._quat import to_matrix_raw as quat_to_matrix_raw
+from ._quat_raw import from_matrix_unnormalized_raw as quat_from_matrix_raw
+from ._quat_raw import hamilton
+from ._quat_raw import to_matrix_raw as quat_to_matrix_raw
 from ._trig import atan2, sinc_cos
 from ._typing import Bool, Float, Real
 
@@ -88,30 +89,6 @@ def _parse_any_seq(fn: str, seq: str) -> tuple[tuple[int, ...], bool]:
     return parse_seq(fn, seq)
 
 
-def _product(p: list, q: list) -> list:
-    """Hamilton product of quaternions given as 4 components, None for an exact zero."""
-
-    def mul(a, b):
-        return None if a is None or b is None else a * b
-
-    def combine(*terms):
-        out = None
-        for sign, t in terms:
-            if t is not None:
-                t = t if sign > 0 else -t
-                out = t if out is None else out + t
-        return out
-
-    pw, px, py, pz = p
-    qw, qx, qy, qz = q
-    return [
-        combine((1, mul(pw, qw)), (-1, mul(px, qx)), (-1, mul(py, qy)), (-1, mul(pz, qz))),
-        combine((1, mul(pw, qx)), (1, mul(px, qw)), (1, mul(py, qz)), (-1, mul(pz, qy))),
-        combine((1, mul(pw, qy)), (-1, mul(px, qz)), (1, mul(py, qw)), (1, mul(pz, qx))),
-        combine((1, mul(pw, qz)), (1, mul(px, qy)), (-1, mul(py, qx)), (1, mul(pz, qw))),
-    ]
-
-
 def to_matrix_raw(angles: Array, axes: tuple[int, ...], extrinsic: bool) -> Array:
     """The product of the (one to three) elementary rotations, through their quaternions.
 
@@ -128,9 +105,9 @@ def to_matrix_raw(angles: Array, axes: tuple[int, ...], extrinsic: bool) -> Arra
         factors.append(q)
     if extrinsic:
         factors = factors[::-1]
-    q = functools.reduce(_product, factors)
+    product = functools.reduce(hamilton, factors)
     zero = jnp.zeros_like(angles[..., 0])
-    return quat_to_matrix_raw(jnp.stack([zero if c is None else c for c in q], axis=-1))
+    return quat_to_matrix_raw(jnp.stack([zero if c is None else c for c in product], axis=-1))
 
 
 def _permuted_quaternion(q: Array, axes: tuple[int, int, int], extrinsic: bool):

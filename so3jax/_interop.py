@@ -15,7 +15,7 @@ from jax import Array
 from jax.typing import ArrayLike, DTypeLike
 
 from ._numerics import check_shape, default_float, prepare
-from ._quat import from_matrix_raw, to_matrix_raw
+from ._quat_raw import from_matrix_raw, to_matrix_raw
 from ._typing import Float, Real
 
 if TYPE_CHECKING:

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
-from ._align import check_samples, prepare_weights
+from ._kabsch import check_samples, prepare_weights
 from ._numerics import broadcast_batch, check_batch, eps, prepare, safe_divide, safe_norm
 from ._polar import project_raw as _project_raw
 from ._skew import cross

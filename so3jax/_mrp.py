@@ -29,7 +29,7 @@ from jax.typing import ArrayLike
 
 from ._coeffs import atan_ratio, cos_half, sinc_half
 from ._numerics import broadcast_batch, prepare
-from ._quat import from_matrix_unnormalized_raw, to_matrix_raw
+from ._quat_raw import from_matrix_unnormalized_raw, to_matrix_raw
 from ._typing import Float, Real
 
 # ---------------------------------------------------------------------------

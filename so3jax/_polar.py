@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from ._numerics import eps
-from ._quat import to_matrix_raw
+from ._quat_raw import largest, pick, to_matrix_raw
 from ._skew import hat_raw
 
 # Newton steps from the upper bound: 12 reach the root to rounding on 2e4 Gaussian
@@ -63,15 +63,6 @@ def _det4(A):
 _PAIRS = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
 
 
-def _pick_largest(keys, *candidates):
-    """The candidate whose key is largest, by comparisons (elementwise, one fused loop)."""
-    k0, k1, k2, k3 = keys
-    first, second = k0 >= k1, k2 >= k3
-    pair = jnp.maximum(k0, k1) >= jnp.maximum(k2, k3)
-    c0, c1, c2, c3 = candidates
-    return jnp.where(pair, jnp.where(first, c0, c1), jnp.where(second, c2, c3))
-
-
 def _horn_quaternion(M: Array) -> Array:
     (a, b, c), (d, e, f), (g, h, i) = ([M[..., r, s] for s in range(3)] for r in range(3))
     K = [
@@ -99,16 +90,16 @@ def _horn_quaternion(M: Array) -> Array:
     keys = [-x for x in diagonal]
     # Column k of adj(K - lam I): entry j is (-1)^(j + k) minor(k, j).
     generic = [
-        _pick_largest(keys, *(_minor(shifted, k, j) * (-1.0) ** (j + k) for k in range(4)))
+        pick(largest(keys), *(_minor(shifted, k, j) * (-1.0) ** (j + k) for k in range(4)))
         for j in range(4)
     ]
     # Rank 1: the largest column of K + lam I (K's diagonal + lam is >= 0 there).
     lifted = [K[k][k] + lam for k in range(4)]
     line = [
-        _pick_largest(lifted, *(K[k][j] + (lam if j == k else 0.0) for k in range(4)))
+        pick(largest(lifted), *(K[k][j] + (lam if j == k else 0.0) for k in range(4)))
         for j in range(4)
     ]
-    rank1 = _pick_largest(keys, *keys) <= (1e3 * eps(M)) * lam * lam * lam
+    rank1 = pick(largest(keys), *keys) <= (1e3 * eps(M)) * lam * lam * lam
     q = [jnp.where(rank1, line_j, gen_j) for line_j, gen_j in zip(line, generic, strict=True)]
     zero = fro_sq == 0
     q[0] = jnp.where(zero, 1.0, q[0])

@@ -25,7 +25,7 @@ from ._numerics import (
     prepare,
     safe_sqrt,
 )
-from ._quat import (
+from ._quat_raw import (
     from_matrix_unnormalized_raw,
     to_rotvec_raw,
 )

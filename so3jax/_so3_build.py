@@ -22,7 +22,7 @@ from ._numerics import (
     safe_norm,
 )
 from ._polar import project_raw as _project_raw
-from ._quat import (
+from ._quat_raw import (
     from_matrix_fused_raw,
     random_raw,
     to_matrix_raw,

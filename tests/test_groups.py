@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from so3jax._groups import reduce, rotation_group
+from so3jax._groups import rotation_group
+from so3jax._reduce import reduce
 
 from helpers import as_jnp, assert_finite, check_transforms, random_rotations
 

@@ -16,6 +16,9 @@ del require_solvers
 from .._solvers.results import RESULTS as RESULTS  # noqa: E402
 from .._solvers.robust import LOSSES as LOSSES  # noqa: E402
 from .._solvers.robust import RobustLoss as RobustLoss  # noqa: E402
+from ._chart import normal_equations as normal_equations  # noqa: E402
+from ._chart import retract as retract  # noqa: E402
+from ._chart import tangent_size as tangent_size  # noqa: E402
 from ._data import PnPProblems as PnPProblems  # noqa: E402
 from ._data import RigidProblems as RigidProblems  # noqa: E402
 from ._data import bal_pose_problems as bal_pose_problems  # noqa: E402
@@ -30,9 +33,6 @@ from ._fit import fit_rigid as fit_rigid  # noqa: E402
 from ._lie import AbstractLieGaussNewton as AbstractLieGaussNewton  # noqa: E402
 from ._lie import LieGaussNewton as LieGaussNewton  # noqa: E402
 from ._lie import LieLevenbergMarquardt as LieLevenbergMarquardt  # noqa: E402
-from ._lie import normal_equations as normal_equations  # noqa: E402
-from ._lie import retract as retract  # noqa: E402
-from ._lie import tangent_size as tangent_size  # noqa: E402
 from ._p3p import p3p as p3p  # noqa: E402
 from ._pnp import solve_pnp as solve_pnp  # noqa: E402
 from ._ransac import RansacFit as RansacFit  # noqa: E402

@@ -20,7 +20,7 @@ from jax import Array
 import so3jax as so3
 
 from .._solvers.robust import RobustLoss
-from ._lie import normal_equations
+from ._chart import normal_equations
 
 # ---------------------------------------------------------------------------
 # Camera models: P_cam (..., 3) -> image points (..., 2)
