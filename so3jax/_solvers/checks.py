@@ -27,6 +27,22 @@ def as_rotation(R: Array) -> tuple[Array, Array]:
     return so3.is_rotation(R, atol=ROTATION_ATOL), so3.project(R)
 
 
+# Newton-Schulz steps of ``near_rotation``: its error e -> 3 e^2 / 4 per step goes from
+# ROTATION_ATOL's 2e-3 to below float64 rounding in three.
+_POLISH_STEPS = 3
+
+
+def near_rotation(R: Array) -> tuple[Array, Array]:
+    """``as_rotation`` for matrices that are used only where they pass: the same flag,
+    and the nearest rotation by Newton-Schulz steps R <- R (3 I - R^T R) / 2 (the polar
+    factor to rounding within ROTATION_ATOL; meaningless elsewhere). A few matrix
+    products where ``so3jax.project``'s closed form would compile to a large kernel."""
+    X = R
+    for _ in range(_POLISH_STEPS):
+        X = 1.5 * X - 0.5 * X @ (jnp.swapaxes(X, -1, -2) @ X)
+    return so3.is_rotation(R, atol=ROTATION_ATOL), X
+
+
 def _describe(trailing: Trailing) -> str:
     return "(..., " + ", ".join(str(k) for k in trailing) + ")"
 

@@ -130,6 +130,7 @@ class Schedule(NamedTuple):
 class LoopState(NamedTuple):
     R: Array
     r: Array  # the edge residuals at R
+    noise: Array  # their noise level (``noise_level``)
     k: Array
     robust_k: Array  # iterations of stage 1 so far (the annealing clock)
     stage: Array  # 0: L1, 1: the loss, 2: least squares on the inliers
@@ -170,10 +171,10 @@ def reweighted_gauss_newton(
     l1 = RobustLoss("l1", schedule.l1_scale)
     floor = 10 * float(jnp.finfo(dtype).eps) ** 0.5
 
-    def target_scale(theta):
+    def target_scale(noise):
         if schedule.scale is not None:
             return jnp.asarray(schedule.scale, dtype)
-        return jnp.maximum(SCALE_PER_SIGMA * noise_level(theta, active), floor)
+        return jnp.maximum(SCALE_PER_SIGMA * noise, floor)
 
     def objective(theta, scale, stage, inliers):
         s = squared_norm(theta, schedule.cost)
@@ -191,10 +192,10 @@ def reweighted_gauss_newton(
             # Re-estimated while annealing (and at the first settled iteration), then
             # frozen: a scale that keeps following the residuals moves the fixed point.
             factor = ANNEAL_START * ANNEAL_RATE ** state.robust_k.astype(dtype)
-            scale = jax.lax.cond(
+            scale = jnp.where(
                 factor > ANNEAL_RATE,
-                lambda: target_scale(theta) * jnp.maximum(factor, 1.0),
-                lambda: state.scale,
+                target_scale(state.noise) * jnp.maximum(factor, 1.0),
+                state.scale,
             )
             settled = factor <= 1
         else:
@@ -211,6 +212,8 @@ def reweighted_gauss_newton(
         R_new = so3.lplus(state.R, x)
         r_new = edge_residuals(R_new, edges, R_rel)
         theta_new = _angles(r_new)
+        # Once per iteration (each of its uses below would otherwise compile a copy).
+        noise_new = noise_level(theta_new, active)
         moves = _angles(x - x[labels])
         rms = jnp.sqrt(jnp.mean(moves * moves))
         peak = jnp.max(moves)
@@ -223,12 +226,7 @@ def reweighted_gauss_newton(
         # Stage changes.
         # The L1 stage has done its part once it moves less than a tenth of the noise:
         # the loss's scale (6 sigma) is then far above what is left to correct.
-        l1_tol = jax.lax.cond(
-            stage == 0,
-            lambda: L1_SETTLED * noise_level(theta_new, active),
-            lambda: jnp.zeros_like(rms),
-        )
-        leave_l1 = (stage == 0) & ((state.k + 1 >= l1_iterations) | still(l1_tol))
+        leave_l1 = (stage == 0) & ((state.k + 1 >= l1_iterations) | still(L1_SETTLED * noise_new))
         robust_settled = (stage == 1) & settled
         if schedule.refit and robust:
             # The inliers are re-chosen at every refit iteration, from the residuals of
@@ -237,10 +235,8 @@ def reweighted_gauss_newton(
             # own residuals confirm its inlier set.
             start_refit = robust_settled & still(REFIT_AT)
             refitting = start_refit | (stage == 2)
-            new_inliers = jax.lax.cond(
-                refitting,
-                lambda: active & (theta_new < OUTLIER_SIGMAS * noise_level(theta_new, active)),
-                lambda: inliers,
+            new_inliers = jnp.where(
+                refitting, active & (theta_new < OUTLIER_SIGMAS * noise_new), inliers
             )
             done = done & jnp.all(new_inliers == inliers)
             # Few edges flagged: start the refit from all of them (least squares), so
@@ -257,6 +253,7 @@ def reweighted_gauss_newton(
         return LoopState(
             R=R_new,
             r=r_new,
+            noise=noise_new,
             k=state.k + 1,
             robust_k=state.robust_k + (state.stage == 1).astype(jnp.int32),
             stage=stage,
@@ -270,12 +267,14 @@ def reweighted_gauss_newton(
 
     r0 = edge_residuals(R, edges, R_rel)
     theta0 = _angles(r0)
-    scale0 = target_scale(theta0)
+    noise0 = noise_level(theta0, active)
+    scale0 = target_scale(noise0)
     stage0 = jnp.array((0 if l1_iterations else 1) if robust else 2, jnp.int32)
     history = jnp.full(schedule.max_iterations + 1, jnp.nan, dtype)
     state = LoopState(
         R=R,
         r=r0,
+        noise=noise0,
         k=jnp.array(0, jnp.int32),
         robust_k=jnp.array(0, jnp.int32),
         stage=stage0,

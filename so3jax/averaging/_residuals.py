@@ -71,5 +71,10 @@ def chordal_cost(R: Array, edges: Array, R_rel: Array, weights: Array) -> Array:
         >>> print(cost.round(6))
         0.019983
     """
-    s = jnp.sin(edge_angles(R, edges, R_rel) / 2)
+    return chordal_cost_of_angles(edge_angles(R, edges, R_rel), weights)
+
+
+def chordal_cost_of_angles(theta: Array, weights: Array) -> Array:
+    """sum_k w_k 8 sin^2(theta_k / 2): ``chordal_cost`` from the edges' residual angles."""
+    s = jnp.sin(theta / 2)
     return jnp.sum(weights * 8 * s * s)

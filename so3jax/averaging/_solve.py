@@ -53,7 +53,7 @@ from jax.typing import ArrayLike
 
 import so3jax as so3
 
-from .._solvers.checks import as_rotation
+from .._solvers.checks import as_rotation, near_rotation
 from .._solvers.results import RESULTS
 from ._cycles import cemp_scores, sampled_triangles
 from ._graph import component_labels
@@ -64,14 +64,13 @@ from ._irls import (
     chain_factor,
     loss_at,
     masked_median,
-    noise_level,
     reweighted_gauss_newton,
     squared_norm,
 )
 from ._linear import solve_connection, solve_laplacian, weighted_degree
 from ._multigrid import build_hierarchy
 from ._options import AveragingOptions, RotationAveraging
-from ._residuals import chordal_cost, edge_residuals
+from ._residuals import chordal_cost_of_angles
 
 # "auto" factorises densely up to this many unknowns per right-hand side (n for the
 # Laplacian, 3n for the chordal relaxation): d^3 / 3 operations per solve.
@@ -139,7 +138,7 @@ def _average(edges, R_rel, weights, R_init, hierarchy, num_nodes: int, options: 
     finite = jnp.all(jnp.isfinite(R_rel), axis=(-1, -2)) & jnp.isfinite(weights)
     # A measurement with rounding counts as the nearest rotation (the residuals' log is
     # defined on rotations only); one far from any rotation is left out.
-    rotation, R_rel = as_rotation(R_rel)
+    rotation, R_rel = near_rotation(R_rel)
     valid = in_range & ~(weights < 0) & (rotation | ~finite)
     keep = finite & valid
     R_rel = jnp.where(keep[:, None, None], R_rel, jnp.broadcast_to(eye, R_rel.shape))
@@ -197,10 +196,12 @@ def _average(edges, R_rel, weights, R_init, hierarchy, num_nodes: int, options: 
     state = reweighted_gauss_newton(R_start, edges, R_rel, base, labels, schedule, solve)
     R = _regauge(state.R, labels)
 
-    theta = jnp.sqrt(jnp.sum(edge_residuals(R, edges, R_rel) ** 2, axis=-1))
+    # The loop's residuals and noise level are those of its last iterate (the gauge
+    # leaves the residuals of the edges within a component alone).
+    theta = jnp.sqrt(jnp.sum(state.r * state.r, axis=-1))
     s = squared_norm(theta, options.cost)
     loss = loss_at(schedule, state.scale)
-    noise = noise_level(theta, active)
+    noise = state.noise
     converged = (state.done if options.refine else jnp.array(True)) & state.solves_ok & init_ok
     converged = converged & jnp.all(jnp.isfinite(R))
     result = RESULTS.where(converged, RESULTS.successful, RESULTS.nonlinear_max_steps_reached)
@@ -214,7 +215,7 @@ def _average(edges, R_rel, weights, R_init, hierarchy, num_nodes: int, options: 
         result=result,
         iterations=state.k,
         cost=jnp.sum(base * loss.rho(s)),
-        chordal_cost=chordal_cost(R, edges, R_rel, base),
+        chordal_cost=chordal_cost_of_angles(theta, base),
         weights=jnp.where(active, loss.weight(s) * chain_factor(theta, options.cost), 0),
         outliers=(state.stage == 2) & active & ~state.inliers
         | (state.stage != 2) & active & (theta > OUTLIER_SIGMAS * noise),
