@@ -797,3 +797,53 @@ def test_generators():
     np.testing.assert_allclose(flip, np.broadcast_to(np.diag([-1.0, 1, -1]), flip.shape), atol=1e-9)
     # And the cameras look horizontally (optical axis in the xy-plane).
     assert np.abs(v.R_true[:, 2, 2]).max() < 1e-9
+
+
+# ---------------------------------------------------------------------------
+# What the result reports is what its rotations give
+# ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("components", [1, 2])
+def test_reported_cost_and_noise_are_those_of_the_returned_rotations(components):
+    """The result's chordal cost, noise level, weights and outliers come from the loop's
+    last residuals (before the per-component gauge is fixed): recomputed here from the
+    returned rotations with so3.distance (another code path)."""
+    from so3jax.averaging._irls import OUTLIER_SIGMAS, noise_level
+
+    data = averaging.synthetic_graph(N, degree=DEGREE, noise_deg=3.0, outlier_fraction=0.2, seed=12)
+    edges, R_rel = data.edges, data.R_rel
+    if components == 2:  # a second copy of the graph, nodes N..2N-1, not linked
+        edges, R_rel = np.concatenate([edges, edges + N]), np.concatenate([R_rel, R_rel])
+    n = components * N
+    sol = averaging.average_rotations(edges, R_rel, n)
+    theta = np.asarray(averaging.edge_angles(sol.R, edges, R_rel))
+    ones = np.ones(len(edges))
+    expected_cost = float(averaging.chordal_cost(sol.R, edges, R_rel, jnp.asarray(ones)))
+    assert abs(float(sol.chordal_cost) - expected_cost) <= 1e-12 * expected_cost
+    expected_noise = float(noise_level(jnp.asarray(theta), jnp.ones(len(edges), bool)))
+    assert abs(float(sol.noise) - expected_noise) <= 1e-12 * expected_noise
+    far = theta > OUTLIER_SIGMAS * expected_noise
+    assert np.array_equal(np.asarray(sol.outliers)[far], far[far])
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_near_rotation_is_the_polar_factor_of_measurements_with_rounding(dtype):
+    """Newton-Schulz steps give scipy's polar factor for matrices up to ROTATION_ATOL / 2
+    off SO(3), to rounding; the flag is is_rotation's."""
+    from scipy.linalg import polar
+
+    from so3jax._solvers.checks import ROTATION_ATOL, near_rotation
+
+    rng = np.random.default_rng(5)
+    R = random_rotations(200, 6)
+    size = np.geomspace(1e-12, ROTATION_ATOL / 2, 200)[:, None, None]
+    M = R + size * rng.uniform(-1, 1, size=(200, 3, 3)) / 3
+    flag, X = near_rotation(jnp.asarray(M, dtype))
+    assert X.dtype == dtype
+    expected = np.stack([polar(m.astype(dtype).astype(np.float64))[0] for m in M])
+    # scipy's SVD-based factor itself differs from so3jax.project by up to 18 eps here.
+    tol = 32 * np.finfo(dtype).eps
+    assert np.abs(np.asarray(X, np.float64) - expected).max() <= tol
+    expected_flag = so3.is_rotation(jnp.asarray(M, dtype), atol=ROTATION_ATOL)
+    np.testing.assert_array_equal(np.asarray(flag), np.asarray(expected_flag))
