@@ -31,7 +31,8 @@ a NaN or Inf in the measurement or the weight (``nonfinite``); a node index outs
 [0, num_nodes) (possible only where the indices are traced: concrete ones raise), a
 negative weight, or a measurement more than 1e-3 from any rotation (``invalid_edge``).
 The rest of the graph is solved all the same. Measurements closer to a rotation than
-that, and ``R_init``, are projected to the nearest rotation (``so3jax.project``).
+that, and ``R_init``, are replaced by the nearest rotation (Newton-Schulz steps for
+the measurements, ``so3jax.project`` for ``R_init``).
 
 References:
     Martinec and Pajdla, "Robust rotation and translation estimation in multiview
