@@ -18,7 +18,7 @@ from jax.typing import ArrayLike
 
 from ._numerics import eps
 from ._quat_raw import to_matrix_raw
-from ._skew import cross, hat_raw
+from ._skew import cross, det3, hat_raw
 from ._so3 import matvec_raw, transpose
 
 # ---------------------------------------------------------------------------
@@ -85,14 +85,10 @@ def minimal_rotation_raw(x: Array, y: Array) -> Array:
     return to_matrix_raw(jnp.where(antiparallel, q_half_turn, q))
 
 
-def _det(M: Array) -> Array:
-    return jnp.sum(M[..., 0, :] * cross(M[..., 1, :], M[..., 2, :]), axis=-1)
-
-
 @jax.custom_jvp
 def _svd_rotation(H: Array, U: Array, Vt: Array) -> tuple[Array, Array]:
     """R = U diag(1, 1, d) V^T and s = (s_1, s_2, d s_3), d = det(U V^T), from H = U S V^T."""
-    d = jnp.where(_det(U) * _det(Vt) < 0, -1.0, 1.0)
+    d = jnp.where(det3(U) * det3(Vt) < 0, -1.0, 1.0)
     signs = jnp.stack([jnp.ones_like(d), jnp.ones_like(d), d], axis=-1)
     U = U * signs[..., None, :]
     R = U @ Vt

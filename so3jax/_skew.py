@@ -31,6 +31,11 @@ def cross(a: Array, b: Array) -> Array:
     return jnp.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
 
 
+def det3(M: Array) -> Array:
+    """Determinants of 3x3 matrices (..., 3, 3): row 0 . (row 1 x row 2)."""
+    return jnp.sum(M[..., 0, :] * cross(M[..., 1, :], M[..., 2, :]), axis=-1)
+
+
 def hat(w: Real[ArrayLike, "*batch 3"]) -> Float[Array, "*batch 3 3"]:
     r"""The cross-product matrix [w]x, so that hat(w) @ v = w x v.
 

@@ -27,12 +27,12 @@ from ._data import rotate_about_axis as rotate_about_axis  # noqa: E402
 from ._data import start_about_centroid as start_about_centroid  # noqa: E402
 from ._data import synthetic_pnp_problems as synthetic_pnp_problems  # noqa: E402
 from ._data import synthetic_rigid_problems as synthetic_rigid_problems  # noqa: E402
-from ._fit import FitOptions as FitOptions  # noqa: E402
 from ._fit import fit_camera_pose as fit_camera_pose  # noqa: E402
 from ._fit import fit_rigid as fit_rigid  # noqa: E402
 from ._lie import AbstractLieGaussNewton as AbstractLieGaussNewton  # noqa: E402
 from ._lie import LieGaussNewton as LieGaussNewton  # noqa: E402
 from ._lie import LieLevenbergMarquardt as LieLevenbergMarquardt  # noqa: E402
+from ._options import FitOptions as FitOptions  # noqa: E402
 from ._p3p import p3p as p3p  # noqa: E402
 from ._pnp import solve_pnp as solve_pnp  # noqa: E402
 from ._ransac import RansacFit as RansacFit  # noqa: E402

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -31,8 +31,9 @@ from .._solvers.checks import (
     work_dtype,
 )
 from .._solvers.results import RESULTS
-from .._solvers.robust import LossKind, RobustLoss, check_loss
+from .._solvers.robust import RobustLoss
 from ._lie import LieGaussNewton, LieLevenbergMarquardt
+from ._options import FitOptions
 from ._pnp import solve_pnp_one
 from ._residuals import (
     Reprojection,
@@ -43,50 +44,6 @@ from ._residuals import (
     rigid_residuals,
 )
 from ._status import PoseFit, collinear, outcome, robust_cost
-
-
-class FitOptions(eqx.Module):
-    """Options of ``fit_rigid`` and ``fit_camera_pose`` (immutable; hashable, so that a
-    repeated call with equal options reuses the compiled solver).
-
-    Attributes:
-        loss: robust loss on each point's squared residual norm: ``None`` (least
-            squares), ``"huber"``, ``"cauchy"``, ``"geman_mcclure"``, ``"l1"`` or
-            ``"l_half"`` (``so3jax.fitting.RobustLoss``).
-        loss_scale: the loss's scale c, in the residual's units (the points' units for
-            ``fit_rigid``, pixels for ``fit_camera_pose``).
-        solver: ``"levenberg_marquardt"`` (default; any start) or ``"gauss_newton"``
-            (fewer operations per step, for starts near the answer).
-        rtol, atol: stopping tolerances on the Gauss-Newton step (radians for the
-            rotation, relative to abs(t) plus absolute for the translation); None:
-            1e-10 in float64, 1e-5 in float32.
-        max_steps: iterations per problem (each one evaluates the residual once).
-        noise: the noise level sigma of the observations, per coordinate, in the
-            residual's units (pixels for ``fit_camera_pose``), or None (unknown). Given,
-            a converged fit succeeds only if its robust RMS residual (from the median
-            of the squared residuals) is at most ``NOISE_FACTOR`` (3) times sigma,
-            ``residual_too_large`` otherwise.
-    """
-
-    loss: LossKind = eqx.field(static=True, default=None)
-    loss_scale: float = 1.0
-    solver: Literal["levenberg_marquardt", "gauss_newton"] = eqx.field(
-        static=True, default="levenberg_marquardt"
-    )
-    rtol: float | None = None
-    atol: float | None = None
-    max_steps: int = eqx.field(static=True, default=100)
-    noise: float | None = eqx.field(static=True, default=None)
-
-    def __check_init__(self):
-        check_loss("FitOptions", self.loss)
-        if self.noise is not None and not self.noise > 0:
-            raise ValueError(f"FitOptions: noise must be positive or None, got {self.noise!r}")
-        if self.solver not in ("levenberg_marquardt", "gauss_newton"):
-            raise ValueError(
-                f"FitOptions: unknown solver {self.solver!r}; expected "
-                "'levenberg_marquardt' or 'gauss_newton'"
-            )
 
 
 def default_tolerance(dtype) -> float:

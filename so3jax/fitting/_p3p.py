@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
+from .._skew import det3
 from .._solvers.checks import batch_shape, check_trailing, work_dtype
 from .._typing import Bool, Float, Real
 
@@ -97,7 +98,7 @@ def _refine_depths(lam: Array, Y: Array, a: Array) -> Array:
 
     def step(_, lam):
         r, J = residual_and_jacobian(lam)
-        det = _det(J)
+        det = det3(J)
         ok = jnp.abs(det) > 0
         new = lam - jnp.where(ok, _adjugate(J) @ r / jnp.where(ok, det, 1), 0)
         # Keep a step only if it does not increase the residual (near a singular J).
@@ -147,7 +148,7 @@ def p3p_one(X: Array, xy: Array) -> tuple[Array, Array, Array]:
         ]
     )
     # det(D1 - g D2) = -det(D2) g^3 + c2 g^2 - c1 g + det(D1), with the adjugate traces.
-    det1, det2 = _det(D1), _det(D2)
+    det1, det2 = det3(D1), det3(D2)
     c1 = jnp.trace(_adjugate(D1) @ D2)
     c2 = jnp.trace(_adjugate(D2) @ D1)
     lead = -det2
@@ -236,10 +237,6 @@ def _filler_points(X: Array, dtype) -> Array:
     """Camera points for invalid slots: a fixed proper triangle (finite poses, not used)."""
     del X
     return jnp.array([[0.0, 0, 1], [1, 0, 1], [0, 1, 1]], dtype)[None]
-
-
-def _det(M: Array) -> Array:
-    return M[0] @ jnp.cross(M[1], M[2])
 
 
 def _adjugate(M: Array) -> Array:

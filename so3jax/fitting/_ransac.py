@@ -26,9 +26,11 @@ import so3jax as so3
 
 from .._solvers.checks import batch_shape, check_same_count, check_trailing, work_dtype
 from .._solvers.results import RESULTS
-from ._fit import FitOptions, PoseFit, fit_camera_pose, fit_rigid
+from ._fit import fit_camera_pose, fit_rigid
+from ._options import FitOptions
 from ._p3p import p3p_one
 from ._residuals import normalised_coordinates, pinhole
+from ._status import PoseFit
 
 # Local optimisation rounds: refit on the inliers, rescore, refit on the new inliers.
 _REFITS = 2
