@@ -285,4 +285,6 @@ def reweighted_gauss_newton(
         linear_steps=jnp.array(0, jnp.int32),
         scale=scale0,
     )
+    if schedule.max_iterations == 0:  # no refinement: nothing to compile for the loop
+        return state
     return jax.lax.while_loop(cond, body, state)
