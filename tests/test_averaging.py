@@ -44,13 +44,14 @@ def test_masked_median_equals_numpy(dtype, size):
     counts, ties, constant values, everything masked (NaN)."""
     from so3jax.averaging._irls import masked_median
 
+    median = jax.jit(masked_median)  # one compilation per shape, not one per operation
     rng = np.random.default_rng(size)
     for trial in range(4):
         values = rng.gamma(2.0, size=size)
         values = {1: np.round(values, 1), 2: np.full(size, 0.3)}.get(trial, values)
         mask = rng.uniform(size=size) < (0.7 if trial < 3 else 0.0)
         values = values.astype(dtype)
-        got = float(masked_median(jnp.asarray(values), jnp.asarray(mask)))
+        got = float(median(jnp.asarray(values), jnp.asarray(mask)))
         if not mask.any():
             assert np.isnan(got)
             continue
@@ -58,7 +59,7 @@ def test_masked_median_equals_numpy(dtype, size):
         assert abs(got - want) <= 2 * np.finfo(dtype).eps * want, (trial, got, want)
         # NaN values are left out, as by np.nanmedian.
         padded = np.append(values, np.array(np.nan, dtype))
-        got_nan = float(masked_median(jnp.asarray(padded), jnp.asarray(np.append(mask, True))))
+        got_nan = float(median(jnp.asarray(padded), jnp.asarray(np.append(mask, True))))
         assert got_nan == got
 
 

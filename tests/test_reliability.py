@@ -264,10 +264,10 @@ def _hessian_rotations() -> np.ndarray:
 def test_hessian_of_project_is_finite_and_matches_differences_of_its_jacobian(dtype):
     Rs = _hessian_rotations()
     f = lambda M: so3.project(M)[0, 1] + 0.5 * so3.project(M)[2, 0]  # noqa: E731
-    H = jax.vmap(jax.hessian(f))(jnp.asarray(Rs, dtype))
+    H = jax.jit(jax.vmap(jax.hessian(f)))(jnp.asarray(Rs, dtype))
     assert np.all(np.isfinite(np.asarray(H)))
     if dtype == np.float64:
-        grad = jax.grad(f)
+        grad = jax.jit(jax.grad(f))
         h = 1e-5
         E = np.random.default_rng(7).normal(size=(3, 3))
         for k, R in enumerate(Rs):
@@ -277,8 +277,8 @@ def test_hessian_of_project_is_finite_and_matches_differences_of_its_jacobian(dt
 
 
 def _hvp(f, x, v):
-    """Hessian-vector product of a scalar f: forward over reverse."""
-    return jax.jvp(jax.grad(f), (x,), (v,))[1]
+    """Hessian-vector product of a scalar f: forward over reverse (one compiled call)."""
+    return jax.jit(lambda x, v: jax.jvp(jax.grad(f), (x,), (v,))[1])(x, v)
 
 
 def test_second_derivatives_of_chordal_mean_and_align_vectors_are_finite(dtype):
