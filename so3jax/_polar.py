@@ -88,18 +88,20 @@ def _horn_quaternion(M: Array) -> Array:
     shifted = [[K[r][s] - lam if r == s else K[r][s] for s in range(4)] for r in range(4)]
     diagonal = [_minor(shifted, k, k) for k in range(4)]  # all <= 0 (K - lam I <= 0)
     keys = [-x for x in diagonal]
+    choice = largest(keys)
     # Column k of adj(K - lam I): entry j is (-1)^(j + k) minor(k, j).
     generic = [
-        pick(largest(keys), *(_minor(shifted, k, j) * (-1.0) ** (j + k) for k in range(4)))
+        pick(choice, *(_minor(shifted, k, j) * (-1.0) ** (j + k) for k in range(4)))
         for j in range(4)
     ]
     # Rank 1: the largest column of K + lam I (K's diagonal + lam is >= 0 there).
     lifted = [K[k][k] + lam for k in range(4)]
+    lifted_choice = largest(lifted)
     line = [
-        pick(largest(lifted), *(K[k][j] + (lam if j == k else 0.0) for k in range(4)))
+        pick(lifted_choice, *(K[k][j] + (lam if j == k else 0.0) for k in range(4)))
         for j in range(4)
     ]
-    rank1 = pick(largest(keys), *keys) <= (1e3 * eps(M)) * lam * lam * lam
+    rank1 = pick(choice, *keys) <= (1e3 * eps(M)) * lam * lam * lam
     q = [jnp.where(rank1, line_j, gen_j) for line_j, gen_j in zip(line, generic, strict=True)]
     zero = fro_sq == 0
     q[0] = jnp.where(zero, 1.0, q[0])
