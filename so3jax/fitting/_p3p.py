@@ -13,6 +13,7 @@ and kept only if they satisfy them; the pose follows from the two triangles' fra
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -20,7 +21,6 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
-from .._skew import det3
 from .._solvers.checks import batch_shape, check_trailing, work_dtype
 from .._typing import Bool, Float, Real
 
@@ -68,101 +68,151 @@ def _quadratic_roots(b: Array, c: Array) -> tuple[Array, Array, Array]:
     return tau1, tau2, real
 
 
-def _eigenvector(A: Array, e: Array) -> Array:
+# Every kernel below works on scalar components (a 3-vector is a tuple of arrays, a
+# 3x3 matrix a tuple of rows): under vmap the batch is then the only array axis, and
+# XLA's elementwise loops run several times faster than on short (..., 3) axes.
+
+
+def _dot(u, v):
+    return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+
+def _sub(u, v):
+    return (u[0] - v[0], u[1] - v[1], u[2] - v[2])
+
+
+def _scale(s, u):
+    return (s * u[0], s * u[1], s * u[2])
+
+
+def _cross(u, v):
+    return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+
+
+def _det(M):
+    return _dot(M[0], _cross(M[1], M[2]))
+
+
+def _adjugate(M):
+    """The adjugate of a 3x3 matrix (transposed cofactors), without division."""
+    c0, c1, c2 = _cross(M[1], M[2]), _cross(M[2], M[0]), _cross(M[0], M[1])
+    return tuple((c0[i], c1[i], c2[i]) for i in range(3))
+
+
+def _trace_of_product(A, B):
+    return sum(A[i][j] * B[j][i] for i in range(3) for j in range(3))
+
+
+def _eigenvector(A, e):
     """A unit eigenvector of the symmetric 3x3 A for its simple eigenvalue e: the largest
-    cross product of two rows of A - e I."""
-    B = A - e * jnp.eye(3, dtype=A.dtype)
-    crosses = jnp.stack([jnp.cross(B[0], B[1]), jnp.cross(B[0], B[2]), jnp.cross(B[1], B[2])])
-    norms = jnp.sum(crosses * crosses, axis=-1)
-    best = crosses[jnp.argmax(norms)]
-    size = jnp.sqrt(jnp.max(norms))
-    return best / jnp.where(size > 0, size, 1)
+    cross product of two rows of A - e I (the first of equal ones)."""
+    B = tuple(tuple(A[i][j] - e if i == j else A[i][j] for j in range(3)) for i in range(3))
+    c01, c02, c12 = _cross(B[0], B[1]), _cross(B[0], B[2]), _cross(B[1], B[2])
+    n01, n02, n12 = _dot(c01, c01), _dot(c02, c02), _dot(c12, c12)
+    first = (n01 >= n02) & (n01 >= n12)
+    second = ~first & (n02 >= n12)
+    best = tuple(
+        jnp.where(first, x, jnp.where(second, y, z)) for x, y, z in zip(c01, c02, c12, strict=True)
+    )
+    size = jnp.sqrt(jnp.maximum(jnp.maximum(n01, n02), n12))
+    return _scale(1 / jnp.where(size > 0, size, 1), best)
 
 
-def _refine_depths(lam: Array, Y: Array, a: Array) -> Array:
+def _refine_depths(lam, y, a):
     """Newton on the three congruence equations |lambda_i y_i - lambda_j y_j|^2 = a_ij,
-    a = (a12, a13, a23), written on the difference vectors rather than on the cosines
-    (2 + b_ij cancels for close rays)."""
-    pairs = ((0, 1), (0, 2), (1, 2))
+    a = (a12, a13, a23), for the depth components lam = (l1, l2, l3) of every candidate,
+    written on the difference vectors rather than on the cosines (2 + b_ij cancels for
+    close rays). Each pair involves two depths, so the Jacobian
+    [[A, B, 0], [C, 0, D], [0, E, F]] is solved by its cofactors (det = -ADE - BCF)."""
 
-    def residual_and_jacobian(lam):
-        P = lam[:, None] * Y
-        rows, res = [], []
-        for k, (i, j) in enumerate(pairs):
-            d = P[i] - P[j]
-            res.append(d @ d - a[k])
-            row = [jnp.zeros_like(lam[0])] * 3
-            row[i], row[j] = 2 * (d @ Y[i]), -2 * (d @ Y[j])
-            rows.append(jnp.stack(row))
-        return jnp.stack(res), jnp.stack(rows)
+    def differences(lam):
+        p = [_scale(l, y[i]) for i, l in enumerate(lam)]
+        return _sub(p[0], p[1]), _sub(p[0], p[2]), _sub(p[1], p[2])
+
+    def residual(d):
+        return tuple(_dot(d[k], d[k]) - a[k] for k in range(3))
 
     def step(_, lam):
-        r, J = residual_and_jacobian(lam)
-        det = det3(J)
+        d = differences(lam)
+        r0, r1, r2 = residual(d)
+        A, B = 2 * _dot(d[0], y[0]), -2 * _dot(d[0], y[1])
+        C, D = 2 * _dot(d[1], y[0]), -2 * _dot(d[1], y[2])
+        E, F = 2 * _dot(d[2], y[1]), -2 * _dot(d[2], y[2])
+        det = -A * D * E - B * C * F
         ok = jnp.abs(det) > 0
-        new = lam - jnp.where(ok, _adjugate(J) @ r / jnp.where(ok, det, 1), 0)
+        inv = jnp.where(ok, 1 / jnp.where(ok, det, 1), 0)
+        new = (
+            lam[0] - inv * (-D * E * r0 - B * F * r1 + B * D * r2),
+            lam[1] - inv * (-C * F * r0 + A * F * r1 - A * D * r2),
+            lam[2] - inv * (C * E * r0 - A * E * r1 - B * C * r2),
+        )
         # Keep a step only if it does not increase the residual (near a singular J).
-        better = jnp.sum(residual_and_jacobian(new)[0] ** 2) <= jnp.sum(r * r)
-        return jnp.where(better & jnp.all(jnp.isfinite(new)), new, lam)
+        s0, s1, s2 = residual(differences(new))
+        keep = (s0 * s0 + s1 * s1 + s2 * s2 <= r0 * r0 + r1 * r1 + r2 * r2) & _finite(new)
+        return tuple(jnp.where(keep, n, o) for n, o in zip(new, lam, strict=True))
 
     return jax.lax.fori_loop(0, _DEPTH_STEPS, step, lam)
 
 
-def _frame(u: Array, v: Array) -> Array:
-    """Orthonormal frame (columns) of two independent vectors: u, then v made orthogonal
-    (Gram-Schmidt twice: once loses orthogonality when v is nearly parallel to u)."""
-    e1 = u / jnp.sqrt(jnp.sum(u * u))
-    w = v - (v @ e1) * e1
-    w = w - (w @ e1) * e1
-    e2 = w / jnp.sqrt(jnp.sum(w * w))
-    return jnp.stack([e1, e2, jnp.cross(e1, e2)], axis=-1)
+def _finite(u):
+    return jnp.isfinite(u[0]) & jnp.isfinite(u[1]) & jnp.isfinite(u[2])
+
+
+def _frame(u, v):
+    """Orthonormal frame (e1, e2, e3) of two independent vectors: u, then v made
+    orthogonal (Gram-Schmidt twice: once loses orthogonality when v is nearly parallel
+    to u)."""
+    e1 = _scale(1 / jnp.sqrt(_dot(u, u)), u)
+    w = _sub(v, _scale(_dot(v, e1), e1))
+    w = _sub(w, _scale(_dot(w, e1), e1))
+    e2 = _scale(1 / jnp.sqrt(_dot(w, w)), w)
+    return e1, e2, _cross(e1, e2)
 
 
 def p3p_one(X: Array, xy: Array) -> tuple[Array, Array, Array]:
     """``p3p`` of one problem: X (3, 3), xy (3, 2) -> R (4, 3, 3), t (4, 3), valid (4,)."""
     dtype = X.dtype
     eps = jnp.finfo(dtype).eps
-    Y = jnp.concatenate([xy, jnp.ones((3, 1), dtype)], axis=-1)
-    Y = Y / jnp.sqrt(jnp.sum(Y * Y, axis=-1, keepdims=True))
-    d12, d13, d23 = X[0] - X[1], X[0] - X[2], X[1] - X[2]
-    a12, a13, a23 = jnp.sum(d12 * d12), jnp.sum(d13 * d13), jnp.sum(d23 * d23)
-    b12, b13, b23 = -2 * (Y[0] @ Y[1]), -2 * (Y[0] @ Y[2]), -2 * (Y[1] @ Y[2])
-    a = jnp.stack([a12, a13, a23])
-    normal = jnp.cross(d12, d13)
+    y = []
+    for i in range(3):
+        inv = 1 / jnp.sqrt(xy[i, 0] * xy[i, 0] + xy[i, 1] * xy[i, 1] + 1)
+        y.append((xy[i, 0] * inv, xy[i, 1] * inv, inv))
+    Xs = [tuple(X[i, k] for k in range(3)) for i in range(3)]
+    d12, d13, d23 = _sub(Xs[0], Xs[1]), _sub(Xs[0], Xs[2]), _sub(Xs[1], Xs[2])
+    a12, a13, a23 = _dot(d12, d12), _dot(d13, d13), _dot(d23, d23)
+    b12, b13, b23 = -2 * _dot(y[0], y[1]), -2 * _dot(y[0], y[2]), -2 * _dot(y[1], y[2])
+    a = (a12, a13, a23)
+    normal = _cross(d12, d13)
     # Collinear world points (or coincident ones) leave the rotation about their line free.
-    proper = jnp.sum(normal * normal) > (16 * eps) ** 2 * a12 * a13
+    proper = _dot(normal, normal) > (16 * eps) ** 2 * a12 * a13
 
     zero = jnp.zeros_like(a12)
-    D1 = jnp.stack(
-        [
-            jnp.stack([a23, 0.5 * a23 * b12, zero]),
-            jnp.stack([0.5 * a23 * b12, a23 - a12, -0.5 * a12 * b23]),
-            jnp.stack([zero, -0.5 * a12 * b23, -a12]),
-        ]
+    D1 = (
+        (a23, 0.5 * a23 * b12, zero),
+        (0.5 * a23 * b12, a23 - a12, -0.5 * a12 * b23),
+        (zero, -0.5 * a12 * b23, -a12),
     )
-    D2 = jnp.stack(
-        [
-            jnp.stack([a23, zero, 0.5 * a23 * b13]),
-            jnp.stack([zero, -a13, -0.5 * a13 * b23]),
-            jnp.stack([0.5 * a23 * b13, -0.5 * a13 * b23, a23 - a13]),
-        ]
+    D2 = (
+        (a23, zero, 0.5 * a23 * b13),
+        (zero, -a13, -0.5 * a13 * b23),
+        (0.5 * a23 * b13, -0.5 * a13 * b23, a23 - a13),
     )
     # det(D1 - g D2) = -det(D2) g^3 + c2 g^2 - c1 g + det(D1), with the adjugate traces.
-    det1, det2 = det3(D1), det3(D2)
-    c1 = jnp.trace(_adjugate(D1) @ D2)
-    c2 = jnp.trace(_adjugate(D2) @ D1)
+    det1, det2 = _det(D1), _det(D2)
+    c1 = _trace_of_product(_adjugate(D1), D2)
+    c2 = _trace_of_product(_adjugate(D2), D1)
     lead = -det2
     lead_ok = jnp.abs(lead) > 0
     inv_lead = 1 / jnp.where(lead_ok, lead, 1)
     g = _cubic_root(c2 * inv_lead, -c1 * inv_lead, det1 * inv_lead)
-    A = D1 - g * D2
+    A = tuple(tuple(D1[i][j] - g * D2[i][j] for j in range(3)) for i in range(3))
 
     # A has the eigenvalue 0; the others solve e^2 - tr(A) e + (sum of 2x2 minors) = 0.
     minors = (
-        A[0, 0] * A[1, 1] - A[0, 1] ** 2 + A[0, 0] * A[2, 2] - A[0, 2] ** 2
-        + A[1, 1] * A[2, 2] - A[1, 2] ** 2
+        A[0][0] * A[1][1] - A[0][1] ** 2 + A[0][0] * A[2][2] - A[0][2] ** 2
+        + A[1][1] * A[2][2] - A[1][2] ** 2
     )  # fmt: skip
-    e1, e2, _ = _quadratic_roots(-jnp.trace(A), minors)
+    e1, e2, _ = _quadratic_roots(-(A[0][0] + A[1][1] + A[2][2]), minors)
     swap = jnp.abs(e1) < jnp.abs(e2)
     e1, e2 = jnp.where(swap, e2, e1), jnp.where(swap, e1, e2)
     v1, v2 = _eigenvector(A, e1), _eigenvector(A, e2)
@@ -190,61 +240,55 @@ def p3p_one(X: Array, xy: Array) -> tuple[Array, Array, Array]:
             l2 = jnp.sqrt(jnp.maximum(depth_sq, 0))
             l3 = tau * l2
             l1 = w0 * l2 + w1 * l3
-            candidates.append(jnp.stack([l1, l2, l3]))
+            candidates.append((l1, l2, l3))
             oks.append(den_ok & qa_ok & (tau > 0) & (depth_sq > 0) & e1_ok)
-    # Rounding may push a real double root off the real line or a depth a little
-    # negative: every finite candidate is refined, and the congruence test decides.
-    lam = jnp.abs(jnp.stack(candidates))
+    # The four candidates side by side: each component has shape (4,). Rounding may
+    # push a real double root off the real line or a depth a little negative: every
+    # finite candidate is refined, and the congruence test decides.
+    lam = tuple(jnp.abs(jnp.stack([c[k] for c in candidates])) for k in range(3))
     ok = jnp.stack(oks) & lead_ok & proper
-    lam = jnp.where(ok[:, None] & jnp.isfinite(lam), lam, 1)
-    lam = jax.vmap(lambda l: _refine_depths(l, Y, a))(lam)
+    usable = ok & _finite(lam)
+    lam = _refine_depths(tuple(jnp.where(usable, l, 1) for l in lam), y, a)
 
-    P_cam = lam[:, :, None] * Y[None, :, :]  # (4, 3 points, 3)
-    diffs = jnp.stack([P_cam[:, 0] - P_cam[:, 1], P_cam[:, 0] - P_cam[:, 2],
-                       P_cam[:, 1] - P_cam[:, 2]], axis=1)  # fmt: skip
-    res = (jnp.sum(diffs * diffs, axis=-1) - a[None, :]) / a[None, :]
-    fits = jnp.max(jnp.abs(res), axis=-1) <= _FIT_TOL * jnp.sqrt(eps)
-    ok = ok & fits & jnp.all(lam > 0, axis=-1) & jnp.all(jnp.isfinite(lam), axis=-1)
+    P = [_scale(lam[i], y[i]) for i in range(3)]  # the camera points, components (4,)
+    diffs = (_sub(P[0], P[1]), _sub(P[0], P[2]), _sub(P[1], P[2]))
+    res = [(_dot(diffs[k], diffs[k]) - a[k]) / a[k] for k in range(3)]
+    size = jnp.maximum(jnp.maximum(jnp.abs(res[0]), jnp.abs(res[1])), jnp.abs(res[2]))
+    positive = (lam[0] > 0) & (lam[1] > 0) & (lam[2] > 0)
+    ok = ok & (size <= _FIT_TOL * jnp.sqrt(eps)) & positive & _finite(lam)
     # Several candidates may converge to one solution: keep the best refined of them.
-    size = jnp.max(jnp.abs(res), axis=-1)
-    close = (
-        jnp.max(jnp.abs(lam[:, None, :] - lam[None, :, :]), axis=-1)
-        <= _FIT_TOL * jnp.sqrt(eps) * jnp.max(lam, axis=-1)[:, None]
+    gap = functools.reduce(
+        jnp.maximum, [jnp.abs(lam[k][:, None] - lam[k][None, :]) for k in range(3)]
     )
+    largest = jnp.maximum(jnp.maximum(lam[0], lam[1]), lam[2])
+    close = gap <= _FIT_TOL * jnp.sqrt(eps) * largest[:, None]
     index = jnp.arange(4)
     preferred = (size[None, :] < size[:, None]) | (
         (size[None, :] == size[:, None]) & (index[None, :] < index[:, None])
     )
     ok = ok & ~jnp.any(close & preferred & ok[None, :], axis=-1)
 
-    world = _frame(d12, d13)
-    safe_world = jnp.where(proper, world, jnp.eye(3, dtype=dtype))
-
-    def pose(P):
-        camera = _frame(P[0] - P[1], P[0] - P[2])
-        R = camera @ safe_world.T
-        t = jnp.mean(P, axis=0) - R @ jnp.mean(X, axis=0)
-        return R, t
-
-    R, t = jax.vmap(pose)(jnp.where(ok[:, None, None], P_cam, _filler_points(X, dtype)))
-    ok = ok & jnp.all(jnp.isfinite(R), axis=(-2, -1)) & jnp.all(jnp.isfinite(t), axis=-1)
+    # Invalid slots get a fixed proper triangle: finite poses, not used.
+    filler = ((0.0, 0.0, 1.0), (1.0, 0.0, 1.0), (0.0, 1.0, 1.0))
+    P = [tuple(jnp.where(ok, c, f) for c, f in zip(P[i], filler[i], strict=True)) for i in range(3)]
+    identity = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    world = tuple(
+        tuple(jnp.where(proper, c, f) for c, f in zip(e, unit, strict=True))
+        for e, unit in zip(_frame(d12, d13), identity, strict=True)
+    )
+    camera = _frame(_sub(P[0], P[1]), _sub(P[0], P[2]))
+    # R = [camera frame] [world frame]^T, the frames' vectors as columns.
+    R = tuple(
+        tuple(sum(camera[k][i] * world[k][j] for k in range(3)) for j in range(3)) for i in range(3)
+    )
+    centroid_X = tuple((Xs[0][k] + Xs[1][k] + Xs[2][k]) / 3 for k in range(3))
+    centroid_P = tuple((P[0][k] + P[1][k] + P[2][k]) / 3 for k in range(3))
+    t = _sub(centroid_P, tuple(_dot(R[i], centroid_X) for i in range(3)))
+    ok = ok & functools.reduce(jnp.logical_and, [_finite(row) for row in R]) & _finite(t)
+    R = jnp.stack([jnp.stack(row, axis=-1) for row in R], axis=-2)
     R = jnp.where(ok[:, None, None], R, jnp.eye(3, dtype=dtype))
-    t = jnp.where(ok[:, None], t, 0)
+    t = jnp.where(ok[:, None], jnp.stack(t, axis=-1), 0)
     return R, t, ok
-
-
-def _filler_points(X: Array, dtype) -> Array:
-    """Camera points for invalid slots: a fixed proper triangle (finite poses, not used)."""
-    del X
-    return jnp.array([[0.0, 0, 1], [1, 0, 1], [0, 1, 1]], dtype)[None]
-
-
-def _adjugate(M: Array) -> Array:
-    """The adjugate of a 3x3 matrix (transposed cofactors), without division."""
-    c0 = jnp.cross(M[1], M[2])
-    c1 = jnp.cross(M[2], M[0])
-    c2 = jnp.cross(M[0], M[1])
-    return jnp.stack([c0, c1, c2], axis=-1)
 
 
 # Compiled once: an eager vmap would dispatch (and compile) each primitive on its own.

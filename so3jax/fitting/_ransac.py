@@ -34,6 +34,8 @@ from ._status import PoseFit
 
 # Local optimisation rounds: refit on the inliers, rescore, refit on the new inliers.
 _REFITS = 2
+# Poses scored per P3P sample, on average over a round (of at most four).
+_POSES_PER_SAMPLE = 3
 
 
 class RansacFit(eqx.Module):
@@ -124,6 +126,20 @@ def _search(
     return R, t, rounds * samples
 
 
+def _transform(R: Array, t: Array, X: Array) -> tuple[Array, Array, Array]:
+    """The components of R X + t for poses (..., 3, 3), (..., 3) and points (..., n, 3),
+    each (..., n). Written out per component: scoring every hypothesis against every
+    match is the inner loop, and XLA runs a batched einsum over the short axes of 3
+    several times slower than these elementwise sums."""
+    X0, X1, X2 = X[..., 0], X[..., 1], X[..., 2]
+
+    def row(i: int) -> Array:
+        r = R[..., i, :, None]
+        return r[..., 0, :] * X0 + r[..., 1, :] * X1 + r[..., 2, :] * X2 + t[..., i, None]
+
+    return row(0), row(1), row(2)
+
+
 def _msac(e2: Array, ok: Array, thr_sq: Array) -> tuple[Array, Array, Array]:
     """(MSAC cost, inlier count, inlier mask) over the last axis of squared residuals."""
     inlier = ok & (e2 < thr_sq)
@@ -196,16 +212,24 @@ def _estimate(
 def _ransac_camera(
     keys, X, uv, camera, threshold, confidence, samples, max_rounds, min_inliers, options
 ) -> RansacFit:
+    fx, fy, cx, cy = (1, 1, 0, 0) if camera is None else (camera[k] for k in range(4))
+
     def residuals(R: Array, t: Array, X: Array, uv: Array, xy: Array) -> tuple[Array, Array]:
-        P = jnp.einsum("...ij,...nj->...ni", R, X) + t[..., None, :]
-        front = P[..., 2] > 0
-        P = jnp.where(front[..., None], P, jnp.ones_like(P))
-        r = pinhole(P, camera) - jnp.broadcast_to(uv, P.shape[:-1] + (2,))
-        return jnp.sum(r * r, axis=-1), front
+        x, y, z = _transform(R, t, X)
+        front = z > 0
+        inv_z = 1 / jnp.where(front, z, 1)
+        ex = fx * (x * inv_z) + cx - uv[..., 0]
+        ey = fy * (y * inv_z) + cy - uv[..., 1]
+        return ex * ex + ey * ey, front
 
     def hypothesize(idx, X, uv, xy):
         R, t, valid = jax.vmap(p3p_one)(X[idx], xy[idx])
-        return R.reshape(-1, 3, 3), t.reshape(-1, 3), valid.reshape(-1)
+        R, t, valid = R.reshape(-1, 3, 3), t.reshape(-1, 3), valid.reshape(-1)
+        # Only the valid poses go on to scoring, at most _POSES_PER_SAMPLE per sample on
+        # average (P3P gives about two): half of the slots hold no pose.
+        keep = _POSES_PER_SAMPLE * idx.shape[0]
+        (slots,) = jnp.nonzero(valid, size=keep, fill_value=0)
+        return R[slots], t[slots], valid[slots] & (jnp.arange(keep) < jnp.sum(valid))
 
     def refit(R, t, mask):
         return fit_camera_pose(X, uv, pinhole, camera, R, t, weights=mask.astype(X.dtype),
@@ -221,8 +245,9 @@ def _ransac_rigid(
     keys, P, Q, threshold, confidence, samples, max_rounds, min_inliers, options
 ) -> RansacFit:
     def residuals(R: Array, t: Array, P: Array, Q: Array) -> tuple[Array, Array]:
-        r = jnp.einsum("...ij,...nj->...ni", R, P) + t[..., None, :] - Q
-        e2 = jnp.sum(r * r, axis=-1)
+        x, y, z = _transform(R, t, P)
+        ex, ey, ez = x - Q[..., 0], y - Q[..., 1], z - Q[..., 2]
+        e2 = ex * ex + ey * ey + ez * ez
         return e2, jnp.ones(e2.shape, bool)
 
     def hypothesize(idx, P, Q):
