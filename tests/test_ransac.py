@@ -218,6 +218,28 @@ def test_ransac_stops_early_on_clean_data_and_hits_the_cap_on_hopeless_data():
     assert not np.asarray(hopeless.fit.success).any()
 
 
+def test_a_problem_does_not_depend_on_the_rest_of_the_batch():
+    """The rounds of the problems still searching are pooled: each problem's outcome
+    must still be that of its own sequential loop, whatever the other problems need
+    (the shapes of the half-outlier test: the same compiled program)."""
+    d, clean_uv, _ = _pnp_with_outliers(100, 100, 0.0, SEED + 8)
+    rates = np.linspace(0, 0.8, 100)
+    uv = clean_uv.copy()
+    for b, rate in enumerate(rates):  # the first round(rate n) matches made outliers
+        m = int(round(rate * 100))
+        uv[b, :m] = np.random.default_rng(b).uniform([0, 0], [640, 480], size=(m, 2))
+    mixed = ransac_camera_pose(jax.random.key(5), d.X, uv, K)
+    drawn = np.asarray(mixed.hypotheses)
+    assert drawn.min() == 128 and drawn.max() >= 512  # the loads differ
+    for b in (0, 60, 99):
+        alone = clean_uv.copy()
+        alone[b] = uv[b]  # every other problem stops after one round
+        out = ransac_camera_pose(jax.random.key(5), d.X, alone, K)
+        assert int(out.hypotheses[b]) == drawn[b]
+        np.testing.assert_array_equal(np.asarray(out.inliers[b]), np.asarray(mixed.inliers[b]))
+        np.testing.assert_array_equal(np.asarray(out.fit.R[b]), np.asarray(mixed.fit.R[b]))
+
+
 def test_ransac_camera_pose_no_wrong_success_on_few_points():
     # float32 (the other tests of the camera run in float64: one compilation each).
     d, uv, _ = _pnp_with_outliers(200, 6, 0.0, SEED + 5)

@@ -30,6 +30,7 @@ from ._fit import fit_camera_pose, fit_rigid
 from ._options import FitOptions
 from ._p3p import p3p_one
 from ._residuals import normalised_coordinates, pinhole
+from ._sampling import pooled_search
 from ._status import PoseFit
 
 # Local optimisation rounds: refit on the inliers, rescore, refit on the new inliers.
@@ -54,76 +55,6 @@ class RansacFit(eqx.Module):
     fit: PoseFit
     inliers: Array
     hypotheses: Array
-
-
-def _distinct_triples(key: Array, n: int, count: int) -> Array:
-    """``count`` uniform samples of three distinct indices in [0, n), shape (count, 3)."""
-    k0, k1, k2 = jax.random.split(key, 3)
-    i = jax.random.randint(k0, (count,), 0, n)
-    j = jax.random.randint(k1, (count,), 0, n - 1)
-    k = jax.random.randint(k2, (count,), 0, n - 2)
-    j = jnp.where(j >= i, j + 1, j)
-    lo, hi = jnp.minimum(i, j), jnp.maximum(i, j)
-    k = jnp.where(k >= lo, k + 1, k)
-    k = jnp.where(k >= hi, k + 1, k)
-    return jnp.stack([i, j, k], axis=-1)
-
-
-def _required_samples(count: Array, n: int, confidence: Array) -> Array:
-    """Samples needed to draw an all-inlier triple with probability ``confidence``, for
-    an inlier ratio count / n (inf for no inliers, 0 for all)."""
-    w = count.astype(confidence.dtype) / n
-    p = w * w * w
-    log_miss = jnp.log1p(-jnp.where(p < 1, p, 0))
-    needed = jnp.log1p(-confidence) / jnp.where(p > 0, log_miss, -1)
-    return jnp.where(p > 0, jnp.where(p < 1, needed, 0), jnp.inf)
-
-
-def _search(
-    key: Array,
-    hypothesize: Callable[[Array], tuple[Array, Array, Array]],
-    score: Callable[[Array, Array], tuple[Array, Array]],
-    n: int,
-    dtype,
-    confidence: Array,
-    samples: int,
-    max_rounds: Array,
-) -> tuple[Array, Array, Array]:
-    """The adaptive hypothesise-and-score loop of one problem: (R, t) of the lowest MSAC
-    cost found, and the number of samples drawn."""
-
-    def cond(state):
-        rounds, _, _, _, _, count = state
-        needed = _required_samples(count, n, confidence)
-        return (rounds < max_rounds) & (rounds * samples < needed)
-
-    def body(state):
-        rounds, key, best_cost, best_R, best_t, best_count = state
-        key, sub = jax.random.split(key)
-        R, t, valid = hypothesize(_distinct_triples(sub, n, samples))
-        cost, count = score(R, t)
-        cost = jnp.where(valid, cost, jnp.inf)
-        i = jnp.argmin(cost)
-        better = cost[i] < best_cost
-        return (
-            rounds + 1,
-            key,
-            jnp.where(better, cost[i], best_cost),
-            jnp.where(better, R[i], best_R),
-            jnp.where(better, t[i], best_t),
-            jnp.where(better, count[i], best_count),
-        )
-
-    start = (
-        jnp.array(0),
-        key,
-        jnp.array(jnp.inf, dtype),
-        jnp.eye(3, dtype=dtype),
-        jnp.zeros(3, dtype),
-        jnp.array(0),
-    )
-    rounds, _, _, R, t, _ = jax.lax.while_loop(cond, body, start)
-    return R, t, rounds * samples
 
 
 def _transform(R: Array, t: Array, X: Array) -> tuple[Array, Array, Array]:
@@ -185,20 +116,17 @@ def _estimate(
     residuals and validity, matches last); ``hypothesize(idx, *problem) -> (R, t,
     valid)`` the minimal-sample poses of one problem; ``refit(R, t, mask) -> PoseFit``
     of the batch."""
-    n, dtype = data[0].shape[1], data[0].dtype
+    n = data[0].shape[1]
 
-    def one(key, *problem):
-        def score(R, t):
-            e2, ok = residuals(R, t, *(x[None] for x in problem))
-            cost, count, _ = _msac(e2, ok, thr_sq)
-            return cost, count
+    def round_best(idx, *problem):
+        R, t, valid = hypothesize(idx, *problem)
+        e2, ok = residuals(R, t, *(x[None] for x in problem))
+        cost, count, _ = _msac(e2, ok, thr_sq)
+        cost = jnp.where(valid, cost, jnp.inf)
+        i = jnp.argmin(cost)
+        return cost[i], count[i], R[i], t[i]
 
-        def propose(idx):
-            return hypothesize(idx, *problem)
-
-        return _search(key, propose, score, n, dtype, confidence, samples, max_rounds)
-
-    R, t, drawn = jax.vmap(one)(keys, *data)
+    R, t, drawn = pooled_search(keys, data, round_best, n, confidence, samples, max_rounds)
 
     def score_batch(R, t):
         e2, ok = residuals(R, t, *data)
