@@ -30,9 +30,11 @@ outliers leave at most 4 inliers). so3jax runs each at batch 100 in float32 and 
 batch 1 and 10,000 on two of them: general scene, 20 points, no outliers
 (``fit_camera_pose`` and ``solve_pnp``, float32 and float64, and ``fit_camera_pose``
 with ``noise=1.0``, float64) and 30% outliers
-(``ransac_camera_pose``, float64). A reference row per configuration, not a contender:
-OpenCV's LM (``SOLVEPNP_ITERATIVE``) started at the truth on the inliers alone, the
-error the data allow (a planar target with few points is ambiguous at 1 px noise).
+(``ransac_camera_pose``, float64); and ``ransac_camera_pose`` at batch 1,000 on 20 and
+100 points with 80% outliers (float64), where the problems need the most rounds. A
+reference row per configuration, not a contender: OpenCV's LM (``SOLVEPNP_ITERATIVE``)
+started at the truth on the inliers alone, the error the data allow (a planar target
+with few points is ambiguous at 1 px noise).
 
 Timing: so3jax is lowered and compiled once per contender, shape and dtype (compile time
 reported apart, on the first configuration that needs it), called once to warm up, then
@@ -596,6 +598,9 @@ def main() -> None:
         runs += [
             Run("general", 20, 0.0, (1, 10_000), dtypes, peers=False),
             Run("general", 20, 0.3, (1, 10_000), (np.float64,), peers=False, only=RANSAC),
+            # RANSAC where the problems need the most rounds: batch 1,000 at 80% outliers.
+            Run("general", 20, 0.8, (1000,), (np.float64,), peers=False, only=RANSAC),
+            Run("general", 100, 0.8, (1000,), (np.float64,), peers=False, only=RANSAC),
         ]
     rows = [row for run in runs for row in run_config(run, a)]
     add_ratios(rows)

@@ -6,9 +6,11 @@ problem, solves each in closed form (``p3p`` for cameras, up to four poses; Kabs
 residual sum_i min(e_i^2, tau^2) (Torr and Zisserman 2000). Rounds go on in a
 ``lax.while_loop`` until the number of samples drawn reaches the adaptive bound
 log(1 - confidence) / log(1 - w^3), w the inlier ratio of the best hypothesis so far,
-or the cap. The best hypothesis is then improved by local optimisation (Chum, Matas and
-Kittler 2003): a least-squares refit on its inliers, kept if it scores better, then
-the inliers of that pose and a final refit on them.
+or the cap; the problems of a batch share the rounds of each iteration (those still
+searching get more, ``_sampling``), and each problem's result is that of its own
+sequential loop. The best hypothesis is then improved by local optimisation (Chum,
+Matas and Kittler 2003): a least-squares refit on its inliers, kept if it scores
+better, then the inliers of that pose and a final refit on them.
 """
 
 from __future__ import annotations
