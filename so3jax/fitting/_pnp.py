@@ -312,7 +312,7 @@ def solve_pnp_one(X: Array, xy: Array, w: Array) -> tuple[Array, Array]:
     sg = jax.lax.stop_gradient
     R, cost = _search(starts, omega_c, _SCREEN_STEPS, newton=False)
     visible = _visible(_in_camera(R, T, Xs, rows=(2,))[0], w)
-    _, kept = jax.lax.top_k(-_screen_rank(R, cost, visible), _KEPT)
+    kept = jnp.argsort(_screen_rank(R, cost, visible))[:_KEPT]
     R, _ = _search(R[kept], omega_c, _SEARCH_STEPS - _SCREEN_STEPS, newton=True)
     points = _in_camera(R, T, Xs)
     error = _object_error(points, u, w)
