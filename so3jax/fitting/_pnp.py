@@ -14,7 +14,8 @@ a sum of positive semidefinite terms (no cancellation). The world points are cen
 on their weighted mean and scaled to unit RMS radius first (t is mapped back after).
 
 r^T Omega r is minimised over SO(3) as SQPnP does: from the nearest rotations to
-+-sqrt(3) e_k for the eigenvectors e_k of Omega, here all nine at once, each refined by
++-sqrt(3) e_k for the eigenvectors e_k of Omega, here all nine at once (planar scenes
+get eight more, made consistent with the plane: ``_starts_in_plane``), each refined by
 a few Gauss-Newton steps on the manifold (the tangent-space Hessian 2 J^T Omega J is that
 of SQPnP's SQP step) with a Levenberg damping that only accepts descent. The best
 distinct candidates then go on with Newton steps (the exact Riemannian Hessian where it
@@ -49,12 +50,12 @@ _STARTS = 9
 # one ranks last). Most starts share a basin; a planar scene has two basins in front
 # and their twins behind (equal error: R Rz(pi), -t). Against all starts run to the end
 # (8,000 noisy problems per kind): the same minimum or a lower one on general scenes and
-# planar ones of 8 or more points; a higher one on 3-7 of the planar 4-6 point ones.
+# planar ones of 8 or more points; a higher one on 2-7 of the planar 4-6 point ones.
 _SCREEN_STEPS = 3
 _KEPT = 8
 _SAME_BASIN = math.radians(5)
 # A scene is planar for the starts when its smallest spread is below this share of its
-# largest.
+# total; then the _PLANE_STARTS nearest eigenvectors (+-) also start completed in the plane.
 _PLANAR = 1e-2
 _PLANE_STARTS = 4
 
