@@ -38,7 +38,7 @@ with few points is ambiguous at 1 px noise).
 
 Timing: so3jax is lowered and compiled once per contender, shape and dtype (compile time
 reported apart, on the first configuration that needs it), called once to warm up, then
-the best of ``--repeats`` calls (the warm-up alone when it took over 2 s), each followed
+the best of ``--repeats`` calls (of one more when the warm-up took over 2 s), each followed
 by ``block_until_ready``, divided by the batch. The peers are looped in Python, float64,
 one problem at a time, on the first ``--peers`` problems of each configuration (the
 same problems as the first of so3jax's batch; fewer if a contender runs past
@@ -358,11 +358,12 @@ def compiled(name: str, fn: Callable, args: tuple) -> tuple[Callable, float]:
 
 
 def best_time(fn: Callable, args: tuple, repeats: int) -> tuple[float, tuple]:
-    """Best of ``repeats`` calls after a warm-up one (the warm-up alone past 2 s)."""
+    """Best of ``repeats`` calls after a warm-up one (of one past 2 s: a first call of a
+    large batch pays for fresh memory)."""
     start = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
     best = time.perf_counter() - start
-    for _ in range(0 if best > 2.0 else repeats):
+    for _ in range(1 if best > 2.0 else repeats):
         start = time.perf_counter()
         jax.block_until_ready(fn(*args))
         best = min(best, time.perf_counter() - start)

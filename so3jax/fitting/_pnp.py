@@ -14,11 +14,13 @@ a sum of positive semidefinite terms (no cancellation). The world points are cen
 on their weighted mean and scaled to unit RMS radius first (t is mapped back after).
 
 r^T Omega r is minimised over SO(3) as SQPnP does: from the nearest rotations to
-+-sqrt(3) e_k for the eigenvectors e_k of Omega, here all nine at once, each refined by
-Gauss-Newton steps on the manifold (the tangent-space Hessian 2 J^T Omega J is that of
-SQPnP's SQP step) with a Levenberg damping that only accepts descent. Of the refined
-candidates the one of lowest error that puts most of the (weighted) points in front of
-the camera (z > 0) wins, then one Newton step with the exact Riemannian Hessian polishes
++-sqrt(3) e_k for the eigenvectors e_k of Omega, here all nine at once (planar scenes
+get eight more, made consistent with the plane: ``_starts_in_plane``), each refined by
+a few Gauss-Newton steps on the manifold (the tangent-space Hessian 2 J^T Omega J is that
+of SQPnP's SQP step) with a Levenberg damping that only accepts descent. The best
+distinct candidates then go on with Newton steps (the exact Riemannian Hessian where it
+is positive definite), and of those the one of lowest error that puts most of the
+(weighted) points in front of the camera (z > 0) wins; one last Newton step polishes
 it. That step is taken from a constant point, so that the derivative of the result
 is the implicit-function one of the minimiser (eigenvectors are never differentiated).
 """
@@ -37,12 +39,25 @@ import so3jax as so3
 from .._solvers.checks import batch_shape, check_same_count, check_trailing, work_dtype
 from .._typing import Float
 
-# Gauss-Newton steps per start. Noise-free problems converge quadratically; with noise
-# the steps contract linearly by about the residual over the curvature, and one exact
-# Newton step polishes the winner (a second one changes R by < 1e-13 rad for n >= 6).
+# Steps per start: _SCREEN_STEPS damped Gauss-Newton ones from every start (a descent
+# that holds far from a minimum), then Newton ones for the candidates kept; one more
+# Newton step polishes the winner.
 _SEARCH_STEPS = 15
 # Eigenvectors of Omega (smallest eigenvalues first) whose projections start the search.
 _STARTS = 9
+# After _SCREEN_STEPS steps from all 2 * _STARTS starts only the _KEPT best go on (those
+# in front of the camera first, one per basin: a candidate within _SAME_BASIN of a better
+# one ranks last). Most starts share a basin; a planar scene has two basins in front
+# and their twins behind (equal error: R Rz(pi), -t). Against all starts run to the end
+# (8,000 noisy problems per kind): the same minimum or a lower one on general scenes and
+# planar ones of 8 or more points; a higher one on 2-7 of the planar 4-6 point ones.
+_SCREEN_STEPS = 3
+_KEPT = 8
+_SAME_BASIN = math.radians(5)
+# A scene is planar for the starts when its smallest spread is below this share of its
+# total; then the _PLANE_STARTS nearest eigenvectors (+-) also start completed in the plane.
+_PLANAR = 1e-2
+_PLANE_STARTS = 4
 
 
 def _mv(omega: Array, r: Array) -> Array:
@@ -114,16 +129,21 @@ def _flat(R: Array) -> Array:
     return R.reshape(R.shape[:-2] + (9,))
 
 
-def _search(R: Array, omega: Array) -> tuple[Array, Array]:
-    """Damped Gauss-Newton from every start at once (R: (k, 3, 3)); (R, cost) after it."""
+def _search(R: Array, omega: Array, steps: int, newton: bool) -> tuple[Array, Array]:
+    """Damped Gauss-Newton from every start at once (R: (k, 3, 3)); (R, cost) after it.
+    With ``newton`` the exact Hessian replaces Gauss-Newton's where it is positive
+    definite: quadratic convergence near a minimum, where Gauss-Newton's is linear
+    (the residual r^T Omega r is not zero with noise)."""
     dtype = R.dtype
     eye = jnp.eye(3, dtype=dtype)
     floor = 16 * jnp.finfo(dtype).eps  # Omega has trace 1: an absolute damping floor
 
     def step(_, state):
         R, y, cost, lam = state
-        grad, gn, _ = _hessians(R, y, omega)
+        grad, gn, exact = _hessians(R, y, omega)
         scale = jnp.trace(gn, axis1=-2, axis2=-1) / 3 + floor
+        if newton:
+            gn = jnp.where(_positive_definite(exact)[:, None, None], exact, gn)
         H = gn + (lam * scale + floor)[:, None, None] * eye[None]
         R_new = so3.exp(-_solve3(H, grad)) @ R
         y_new = _mv(omega, _flat(R_new))
@@ -138,7 +158,7 @@ def _search(R: Array, omega: Array) -> tuple[Array, Array]:
     y = _mv(omega, _flat(R))
     cost = jnp.sum(_flat(R) * y, axis=-1)
     lam = jnp.full(R.shape[:-2], 1e-6, dtype)
-    R, _, cost, _ = jax.lax.fori_loop(0, _SEARCH_STEPS, step, (R, y, cost, lam))
+    R, _, cost, _ = jax.lax.fori_loop(0, steps, step, (R, y, cost, lam))
     return R, cost
 
 
@@ -150,6 +170,88 @@ def _newton(R: Array, omega: Array) -> Array:
     damped = gn + (jnp.trace(gn) * 1e-6 + floor) * jnp.eye(3, dtype=R.dtype)
     H = jnp.where(_positive_definite(exact), exact, damped)
     return so3.exp(-_solve3(H, grad)) @ R
+
+
+def _screen_rank(R: Array, cost: Array, visible: Array) -> Array:
+    """Rank of the screened candidates (lowest first): those in front of the camera by
+    their error, then those behind, then those within _SAME_BASIN of a better one."""
+    # r^T Omega r <= 3 (Omega has trace 1): + 4 ranks a class after the one before it.
+    key = jnp.where(visible, cost, cost + 4)
+    order = jnp.arange(key.shape[0])
+    # before[a, b]: b ranks before a (ties by index).
+    before = (key[None, :] < key[:, None]) | (
+        (key[None, :] == key[:, None]) & (order[None, :] < order[:, None])
+    )
+    # tr(R_a^T R_b) = 1 + 2 cos(angle between them).
+    close = jnp.einsum("aij,bij->ab", R, R) > 1 + 2 * math.cos(_SAME_BASIN)
+    return jnp.where(jnp.any(before & close, axis=1), key + 8, key)
+
+
+def _starts_in_plane(E: Array, Xs: Array, w: Array) -> Array:
+    """The start matrices E (k, 3, 3) made consistent with a planar scene.
+
+    With the points in a plane of normal m, R X depends on R (I - m m^T) only, so Omega
+    has three more null directions (R + v m^T for any v) and its near-null eigenvectors
+    mix them in: their projections are arbitrary rotations. Here the normal column is
+    rebuilt from the in-plane ones, E m = (E p1) x (E p2) = cof(E) m for in-plane axes
+    p1 x p2 = m (scaled alike), which maps the true r (times any alpha) to the true R
+    or its twin. The normal is the largest column of adj(S), S the points' scatter
+    (exact for rank 2); no eigensolver (a batched LAPACK call more in the solver's
+    program can deadlock XLA's CPU runtime)."""
+    sg = jax.lax.stop_gradient
+    Xs, w = sg(Xs), sg(w)
+    S = [[jnp.sum(w * Xs[:, i] * Xs[:, j]) for j in range(3)] for i in range(3)]
+    rows = [jnp.stack(row) for row in S]
+    adj = jnp.stack([jnp.cross(rows[1], rows[2]), jnp.cross(rows[2], rows[0]),
+                     jnp.cross(rows[0], rows[1])])  # fmt: skip
+    sizes = jnp.sum(adj * adj, axis=-1)
+    normal = adj[jnp.argmax(sizes)]
+    normal = normal / jnp.sqrt(jnp.where(sizes.max() > 0, sizes.max(), 1))
+    # Smallest spread: det(S) / tr(adj(S)) (the rest's product over their sum).
+    det = jnp.sum(rows[0] * adj[0])
+    smallest = det / jnp.where(jnp.trace(adj) > 0, jnp.trace(adj), 1)
+    planar = smallest < _PLANAR * (S[0][0] + S[1][1] + S[2][2])
+    En = jnp.sum(E * normal[None, None, :], axis=-1)  # E m
+    in_plane = E - En[:, :, None] * normal[None, None, :]
+    e0, e1, e2 = in_plane[:, :, 0], in_plane[:, :, 1], in_plane[:, :, 2]
+    cof_m = (normal[0] * jnp.cross(e1, e2) + normal[1] * jnp.cross(e2, e0)
+             + normal[2] * jnp.cross(e0, e1))  # fmt: skip
+    size = jnp.sum(in_plane * in_plane, axis=(-2, -1))[:, None] / 2
+    column = cof_m / jnp.sqrt(jnp.where(size > 0, size, 1))
+    completed = in_plane + column[:, :, None] * normal[None, None, :]
+    return jnp.where(planar, completed, E)
+
+
+def _in_camera(R: Array, T: Array, Xs: Array, rows: tuple[int, ...] = (0, 1, 2)) -> list[Array]:
+    """Rows of the points in the camera frame, R X_s + t(r), for each rotation R (k, 3, 3):
+    one (k, n) array per row asked for (written out: a reduction over an axis of 3 is
+    several times slower on the CPU)."""
+    sg = jax.lax.stop_gradient
+    T, Xs = sg(T), sg(Xs)
+    r = _flat(R)
+    out = []
+    for a in rows:
+        t_a = -jnp.sum(T[a][None] * r, axis=-1)
+        out.append(sum(R[:, a, j, None] * Xs[None, :, j] for j in range(3)) + t_a[:, None])
+    return out
+
+
+def _visible(depth: Array, w: Array) -> Array:
+    """Whether most of the weight is in front of the camera, per candidate (depth (k, n))."""
+    sg = jax.lax.stop_gradient
+    front = jnp.sum(jnp.where(depth > 0, sg(w)[None], 0), axis=-1)
+    return 2 * front > sg(jnp.sum(w))
+
+
+def _object_error(points: list[Array], u: Array, w: Array) -> Array:
+    """sum_i w_i |P_i p_i|^2 from the residuals themselves (points: rows (k, n)), where
+    r^T Omega r cancels: on noise-free data it tells the true pose (error ~ eps^2) from
+    a close second minimum (1e-17 in r^T Omega r is rounding)."""
+    sg = jax.lax.stop_gradient
+    u = sg(u)
+    along = sum(p * u[None, :, a] for a, p in enumerate(points))
+    rho_sq = sum(jnp.square(p - along * u[None, :, a]) for a, p in enumerate(points))
+    return jnp.sum(sg(w)[None] * rho_sq, axis=-1)
 
 
 def solve_pnp_one(X: Array, xy: Array, w: Array) -> tuple[Array, Array]:
@@ -185,15 +287,17 @@ def solve_pnp_one(X: Array, xy: Array, w: Array) -> tuple[Array, Array]:
     u = b / jnp.sqrt(jnp.sum(b * b, axis=-1, keepdims=True))
     P = eye[None] - u[:, :, None] * u[:, None, :]
     Q = jnp.einsum("n,nij->ij", w, P)
-    # A_i r = R X_i for r = vec(R) row-major: A_i[a, 3 j + k] = delta_aj X_ik.
-    A = (eye[None, :, :, None] * Xs[:, None, None, :]).reshape(n, 3, 9)
-    B = jnp.einsum("n,nab,nbc->ac", w, P, A)
+    # A_i r = R X_i for r = vec(R) row-major: A_i[a, 3 j + k] = delta_aj X_ik, so
+    # (P_i A_i)[a, 3 j + k] = P_i[a, j] X_ik, written out (a batched 3 x 3 by 3 x 9 dot
+    # is several times slower on the CPU).
+    PA = (P[:, :, :, None] * Xs[:, None, None, :]).reshape(n, 3, 9)
+    B = jnp.sum(w[:, None, None] * PA, axis=0)
     # Q is singular only if all bearings agree (or nothing has weight): the ridge keeps its
     # inverse finite. It is eps^2 relative: a ridge of eps would bias the depth (Q's weak
     # direction, about the field of view squared) by far more than eps.
     Q_safe = Q + (jnp.finfo(dtype).eps ** 2 * jnp.trace(Q)) * eye
     T = jax.vmap(lambda col: _solve3(Q_safe, col), in_axes=1, out_axes=1)(B)
-    PM = jnp.einsum("nab,nbc->nac", P, A - T[None])
+    PM = PA - sum(P[:, :, j, None] * T[None, j, None, :] for j in range(3))
     omega = jnp.einsum("n,nac,nad->cd", w, PM, PM)
     norm = jnp.trace(omega)
     omega = omega / jnp.where(norm > 0, norm, 1)
@@ -202,17 +306,20 @@ def solve_pnp_one(X: Array, xy: Array, w: Array) -> tuple[Array, Array]:
     omega_c = jax.lax.stop_gradient(omega)
     _, vectors = jnp.linalg.eigh(omega_c)
     E = math.sqrt(3) * jnp.swapaxes(vectors[:, :_STARTS], 0, 1).reshape(_STARTS, 3, 3)
-    starts = so3.project(jnp.concatenate([E, -E], axis=0))
-    R, cost = _search(starts, omega_c)
-
-    # Depth of each point for each candidate: row 2 of R X_s + t(r).
+    # The nearest eigenvectors once more, completed in the plane if the scene is planar.
+    near = E[:_PLANE_STARTS]
+    in_plane = _starts_in_plane(jnp.concatenate([near, -near], axis=0), Xs, w)
+    starts = so3.project(jnp.concatenate([E, -E, in_plane], axis=0))
     sg = jax.lax.stop_gradient
-    depth_t = -jnp.sum(sg(T[2])[None] * _flat(R), axis=-1)
-    depth = jnp.sum(R[:, None, 2, :] * sg(Xs)[None], axis=-1) + depth_t[:, None]
-    front = jnp.sum(jnp.where(depth > 0, sg(w)[None], 0), axis=-1)
-    visible = 2 * front > sg(jnp.sum(w))
+    R, cost = _search(starts, omega_c, _SCREEN_STEPS, newton=False)
+    visible = _visible(_in_camera(R, T, Xs, rows=(2,))[0], w)
+    kept = jnp.argsort(_screen_rank(R, cost, visible))[:_KEPT]
+    R, _ = _search(R[kept], omega_c, _SEARCH_STEPS - _SCREEN_STEPS, newton=True)
+    points = _in_camera(R, T, Xs)
+    error = _object_error(points, u, w)
+    visible = _visible(points[2], w)
     best = jnp.where(
-        jnp.any(visible), jnp.argmin(jnp.where(visible, cost, jnp.inf)), jnp.argmin(cost)
+        jnp.any(visible), jnp.argmin(jnp.where(visible, error, jnp.inf)), jnp.argmin(error)
     )
     # One exact Newton step from the winner (a constant): quadratic convergence, and the
     # derivative of the minimiser by the implicit function theorem.
@@ -225,8 +332,9 @@ def solve_pnp_one(X: Array, xy: Array, w: Array) -> tuple[Array, Array]:
 
 
 # Problems solved together by one vmap: large batches go through a loop over chunks of
-# this size, whose working set stays in cache (a whole-batch vmap is memory bound).
-_CHUNK = 64
+# this size. Small chunks pay the loops' per-operation overhead many times; larger ones
+# leave the cache.
+_CHUNK = 1024
 
 
 @jax.jit
