@@ -4,18 +4,13 @@ The library must keep float32 inputs in float32 with x64 on, and must broadcast
 explicitly (rank promotion "raise"). Strict promotion catches a float64 constant
 leaking into a float32 computation.
 
-The suite is compile-bound, so XLA's backend runs at optimisation level 0
-(``JAX_DISABLE_MOST_OPTIMIZATIONS``; set in the environment so the benchmark
-subprocesses inherit it). The programs are the same at the HLO level, which is
-where every numerical decision is made; only the machine code is less tuned. The
-example scripts run at full optimisation, as a user runs them (test_examples.py).
+The suite compiles at XLA's default optimisation level. At level 0
+(``JAX_DISABLE_MOST_OPTIMIZATIONS``) it is a quarter faster, but with jaxlib 0.10.2
+test workers then died, in about half of the full runs, of a segmentation fault inside
+XLA's compile call, in a different test each time.
 """
 
-import os
-
-os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
-
-import jax  # noqa: E402
+import jax
 import numpy as np
 import pytest
 
