@@ -20,16 +20,17 @@ Contenders, all without an initial guess:
 - so3jax: ``fitting.fit_camera_pose`` from its default start, ``fitting.solve_pnp``
   alone (on normalised coordinates, the conversion from pixels timed with it) and, with
   outliers, ``fitting.ransac_camera_pose`` (threshold 4 px), each in float32 and
-  float64, one jitted call per batch; with 8 points or more also ``fit_camera_pose``
-  with ``FitOptions(noise=1.0)`` (a converged fit whose robust RMS residual exceeds
-  3 px is not a success), float64 only.
+  float64, one jitted call per batch; and ``fit_camera_pose`` with the noise level and
+  tolerance stated, ``FitOptions(noise=1.0, max_rotation_error=5 degrees)`` (a
+  converged fit whose robust RMS residual exceeds 3 px, or whose rotation the data do
+  not fix within 5 degrees at 4 standard deviations, is not a success), float64 only.
 
 Configurations: general and planar scenes with 4, 6, 8, 20 and 100 points and no
 outliers; with 8, 20 and 100 points also 30%, 50% and 80% outliers (4 or 6 points with
 outliers leave at most 4 inliers). so3jax runs each at batch 100 in float32 and float64;
 batch 1 and 10,000 on two of them: general scene, 20 points, no outliers
 (``fit_camera_pose`` and ``solve_pnp``, float32 and float64, and ``fit_camera_pose``
-with ``noise=1.0``, float64) and 30% outliers
+with the stated noise and tolerance, float64) and 30% outliers
 (``ransac_camera_pose``, float64); and ``ransac_camera_pose`` at batch 1,000 on 20 and
 100 points with 80% outliers (float64), where the problems need the most rounds. A
 reference row per configuration, not a contender: OpenCV's LM (``SOLVEPNP_ITERATIVE``)
@@ -52,6 +53,11 @@ contender said it succeeded while its rotation is more than 5 degrees off (OpenC
 ``fit.success``; ``solve_pnp`` reports no status). Ratio: so3jax time / that of the
 fastest peer of the same kind on the configuration: RANSAC (``solvePnPRansac``, PoseLib)
 for ``ransac_camera_pose``, the ``solvePnP`` variants for the others.
+
+Census: every kind above (scene, points, outlier rate) once more with ``--census``
+problems (10,000 by default), so3jax only, float64, one batch: ``fit_camera_pose``
+without outliers, ``ransac_camera_pose`` with them, each with default options and with
+the stated noise and tolerance; the count of wrong successes.
 
 Run: ``python benchmarks/bench_pnp.py [--quick] [--json out.json]``; ``--quick`` (general
 scene, 12 points, 0% and 30% outliers, batch 8, float64, 4 peer problems) leaves
@@ -306,9 +312,13 @@ def _fit(key, X, uv):
     return fit.R, fit.t, fit.success, fit.steps
 
 
+# The noise level and the tolerance a user who wants no wrong success states: the
+# benchmark's own noise and wrong-success angle.
+STATED = fitting.FitOptions(noise=1.0, max_rotation_error=float(np.radians(WRONG_DEG)))
+
+
 def _fit_noise(key, X, uv):
-    options = fitting.FitOptions(noise=1.0)
-    fit = fitting.fit_camera_pose(X, uv, fitting.pinhole, jnp.asarray(K, X.dtype), options=options)
+    fit = fitting.fit_camera_pose(X, uv, fitting.pinhole, jnp.asarray(K, X.dtype), options=STATED)
     return fit.R, fit.t, fit.success, fit.steps
 
 
@@ -326,16 +336,23 @@ def _ransac(key, X, uv):
     return out.fit.R, out.fit.t, out.fit.success, out.hypotheses
 
 
+def _ransac_noise(key, X, uv):
+    out = ransac_camera_pose(  # pyright: ignore[reportOptionalCall]
+        key, X, uv, jnp.asarray(K, X.dtype), threshold=THRESHOLD_PX, options=STATED
+    )
+    return out.fit.R, out.fit.t, out.fit.success, out.hypotheses
+
+
 QUICK = ("so3jax fit_camera_pose", "so3jax solve_pnp")
-NOISE = "so3jax fit_camera_pose noise=1px"
+NOISE = "so3jax fit_camera_pose noise=1px, 5 deg"
+RANSAC_NOISE = "so3jax ransac_camera_pose noise=1px, 5 deg"
 RANSAC = ("so3jax ransac_camera_pose",)
 
 
 def so3jax_contenders(outliers: float, n: int) -> list[tuple[str, Callable | None, str, tuple]]:
     """(name, function or None, why it is missing, dtypes: () for all)."""
     out: list[tuple[str, Callable | None, str, tuple]] = [("so3jax fit_camera_pose", _fit, "", ())]
-    if n >= 8 and "noise" in fitting.FitOptions.__dataclass_fields__:
-        out.append((NOISE, _fit_noise, "", (np.float64,)))
+    out.append((NOISE, _fit_noise, "", (np.float64,)))
     out.append(("so3jax solve_pnp", _solve if solve_pnp else None, SOLVE_PNP_MISSING, ()))
     if outliers > 0:
         ransac = _ransac if ransac_camera_pose else None
@@ -432,6 +449,51 @@ def run_config(run: Run, a) -> list[dict]:
                 rows.append(row)
                 _say(row)
     return rows
+
+
+def census(count: int) -> list[dict]:
+    """Wrong successes of so3jax over ``count`` problems of every kind (float64, one
+    batch each): the fits without outliers, RANSAC with them; default options and the
+    stated noise and tolerance (``STATED``)."""
+    rows = []
+    for scene in ("general", "planar"):
+        for n in (4, 6, 8, 20, 100):
+            for outliers in (0.0, 0.3, 0.5, 0.8) if n >= 8 else (0.0,):
+                seed = zlib.crc32(f"census {scene} {n} {outliers}".encode())
+                d = problems(scene, n, outliers, count, seed)
+                if outliers == 0:
+                    contenders = [("so3jax fit_camera_pose", _fit), (NOISE, _fit_noise)]
+                else:
+                    contenders = [("so3jax ransac_camera_pose", _ransac),
+                                  (RANSAC_NOISE, _ransac_noise)]  # fmt: skip
+                args = (jax.random.key(1), jnp.asarray(d["X"]), jnp.asarray(d["uv"]))
+                for name, fn in contenders:
+                    exe, _ = compiled(name, fn, args)
+                    start = time.perf_counter()
+                    R, _, ok, _ = jax.block_until_ready(exe(*args))
+                    seconds = time.perf_counter() - start
+                    rot = rotation_error_deg(np.asarray(R), d["R"])
+                    ok = np.asarray(ok, bool)
+                    row = {"scene": scene, "points": n, "outliers": outliers, "contender": name,
+                           "problems": count, "success_rate": float(ok.mean()),
+                           "wrong_successes": int(np.sum(ok & (rot > WRONG_DEG))),
+                           "within_rate": float(np.mean(rot <= WRONG_DEG)),
+                           "time_s": seconds / count}  # fmt: skip
+                    rows.append(row)
+                    print(f"census {scene:7s} n={n:3d} out={outliers:.0%} {name:42s} success "
+                          f"{row['success_rate']:.1%}, wrong {row['wrong_successes']}, within "
+                          f"{WRONG_DEG:g} deg {row['within_rate']:.1%}", flush=True)  # fmt: skip
+    return rows
+
+
+def census_table(rows: list[dict]) -> str:
+    header = ["scene", "points", "outliers", "contender", "problems", "success",
+              f"wrong successes (> {WRONG_DEG:g} deg)", f"within {WRONG_DEG:g} deg",
+              "time / problem"]  # fmt: skip
+    body = [[r["scene"], r["points"], f"{r['outliers']:.0%}", r["contender"], r["problems"],
+             f"{r['success_rate']:.1%}", r["wrong_successes"], f"{r['within_rate']:.1%}",
+             fmt_time(r["time_s"])] for r in rows]  # fmt: skip
+    return markdown_table(header, body)
 
 
 def _say(row: dict) -> None:
@@ -542,7 +604,7 @@ def summary_table(rows: list[dict], batch: int) -> str:
     header = [
         "scene", "points", "outliers", "oracle (deg)", "most accurate peer",
         "its time; median / p99 (deg); wrong success", "fastest peers (direct; RANSAC)",
-        "so3jax fit_camera_pose", "so3jax fit_camera_pose noise=1px",
+        "so3jax fit_camera_pose", "so3jax fit_camera_pose noise=1px, 5 deg",
         "so3jax solve_pnp / ransac_camera_pose",
     ]  # fmt: skip
     body = []
@@ -579,6 +641,8 @@ def main() -> None:
     parser.add_argument("--peer-budget", type=float, default=3.0, help="seconds per peer row")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--json", type=str, default=None, help="write the rows to this file")
+    parser.add_argument("--census", type=int, default=10_000,
+                        help="problems per kind in the wrong-success census; 0: none")  # fmt: skip
     a = parser.parse_args()
     info = machine_info()
     print(machine_line(info))
@@ -586,7 +650,7 @@ def main() -> None:
           f"{poselib.__version__ if poselib else 'absent'}", flush=True)  # fmt: skip
     dtypes = (np.float32, np.float64)
     if a.quick:  # without ransac_camera_pose, whose compile alone takes ~25 s
-        a.peers, a.repeats, a.peer_budget = 4, 2, 0.5
+        a.peers, a.repeats, a.peer_budget, a.census = 4, 2, 0.5, 0
         runs = [Run("general", 12, f, (8,), (np.float64,), only=QUICK) for f in (0.0, 0.3)]
     else:
         runs = [
@@ -624,8 +688,12 @@ def main() -> None:
         scaling = sorted((r for r in rows if series(r) in scaled),
                          key=lambda r: (*series(r), r["batch"]))  # fmt: skip
         print(table(scaling))
+    counted = census(a.census) if a.census else []
+    if counted:
+        print(f"\nWrong-success census ({a.census} problems per kind, float64, one batch):\n")
+        print(census_table(counted))
     if a.json:
-        write_json(a.json, {"machine": info, "rows": rows})
+        write_json(a.json, {"machine": info, "rows": rows, "census": counted})
 
 
 if __name__ == "__main__":

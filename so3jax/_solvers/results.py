@@ -46,3 +46,8 @@ class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "The solver converged, but the robust RMS residual exceeds the stated noise "
         "level times the allowed factor: the data are not explained by the pose."
     )
+    poorly_determined = (
+        "The solver converged, but the data determine the rotation only loosely: the "
+        "allowed factor times its predicted RMS error (from the Gauss-Newton covariance) "
+        "exceeds the stated rotation tolerance."
+    )

@@ -23,7 +23,7 @@ from jax import Array
 MAX_UNROLLED = 16
 
 
-def _factor(A: Array) -> list[list[Array]]:
+def factor(A: Array) -> list[list[Array]]:
     """Lower-triangular L with L L^T = A, as a ragged list of scalars."""
     k = A.shape[-1]
     L: list[list[Array]] = []
@@ -61,7 +61,7 @@ class DenseCholesky(lx.AbstractLinearSolver):
             raise ValueError(f"DenseCholesky: expected a square matrix, got shape {matrix.shape}")
         if k > MAX_UNROLLED:
             return jnp.linalg.cholesky(matrix)
-        L = _factor(matrix)
+        L = factor(matrix)
         zero = jnp.zeros_like(L[0][0])
         entries = [L[i][j] if j <= i else zero for i in range(k) for j in range(k)]
         return jnp.stack(entries).reshape(k, k)

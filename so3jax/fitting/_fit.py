@@ -34,7 +34,7 @@ from .._solvers.results import RESULTS
 from .._solvers.robust import RobustLoss
 from ._lie import LieGaussNewton, LieLevenbergMarquardt
 from ._options import FitOptions
-from ._pnp import solve_pnp_one
+from ._pnp import solve_pnp_with_alternatives
 from ._residuals import (
     Reprojection,
     default_in_front,
@@ -113,9 +113,12 @@ def _fit_rigid(P, Q, R0, t0, weights, options: FitOptions) -> PoseFit:
             geometric=lambda R, t: jnp.array(True),
             cost=robust_cost(rigid_residuals, args, solver.loss),
             known_pose=(R_known, _rigid_translation(P, Q, R_known, weights)),
+            alternatives=None,
             residual=lambda y: rigid_residuals(y, args),
             weights=weights,
             noise=options.noise,
+            max_rotation_error=options.max_rotation_error,
+            normal_equations=lambda y: rigid_normal_equations(y, args, solver.loss),
             scale=jnp.max(jnp.abs(Q), initial=0),
         )
 
@@ -161,6 +164,7 @@ def _without_points(batch: tuple[int, ...], R0, t0, dtype) -> PoseFit:
         jnp.zeros(batch, bool),
         jnp.zeros(batch, int),
         jnp.zeros(batch, dtype),
+        jnp.full(batch, jnp.inf, dtype),
     )
 
 
@@ -172,6 +176,7 @@ def _cast(fit: PoseFit, dtype) -> PoseFit:
         fit.converged,
         fit.steps,
         fit.cost.astype(dtype),
+        fit.rotation_error.astype(dtype),
     )
 
 
@@ -258,13 +263,15 @@ def _fit_camera(X, uv, project, camera, R0, t0, weights, in_front, options: FitO
         if project is pinhole:
             # The globally correct closed form: the default start, and the pose that a
             # converged fit from another start must not cost more than.
-            known = solve_pnp_one(X, normalised_coordinates(uv, camera), weights)
+            xy = normalised_coordinates(uv, camera)
+            known, alternatives = solve_pnp_with_alternatives(X, xy, weights)
             if R0 is None:
                 R0, t0 = known[0], known[1] if t0 is None else t0
         R0 = so3.identity(dtype=dtype) if R0 is None else R0
         t0 = _centroid_start(X, R0) if t0 is None else t0
         if project is not pinhole:
             known = (R0, t0)  # LM never ends above its start: no certificate
+            alternatives = None
         args = (X, uv, camera, weights)
         sol = optx.least_squares(
             residual, solver, (R0, t0), args, max_steps=options.max_steps, throw=False
@@ -280,9 +287,12 @@ def _fit_camera(X, uv, project, camera, R0, t0, weights, in_front, options: FitO
             geometric=visible,
             cost=robust_cost(residual, args, solver.loss),
             known_pose=known,
+            alternatives=alternatives,
             residual=lambda y: residual(y, args),
             weights=weights,
             noise=options.noise,
+            max_rotation_error=options.max_rotation_error,
+            normal_equations=lambda y: residual.normal_equations(y, args, solver.loss),
             scale=jnp.max(jnp.abs(uv), initial=0),
         )
 

@@ -30,6 +30,11 @@ class FitOptions(eqx.Module):
             a converged fit succeeds only if its robust RMS residual (from the median
             of the squared residuals) is at most ``NOISE_FACTOR`` (3) times sigma,
             ``residual_too_large`` otherwise.
+        max_rotation_error: a tolerance on the rotation in radians, or None. Given, a
+            converged fit succeeds only if ``UNCERTAINTY_FACTOR`` (4) times its
+            predicted RMS rotation error (``PoseFit.rotation_error``, at ``noise``
+            where given) is within it, ``poorly_determined`` otherwise: the way to
+            never call a loosely determined pose a success.
     """
 
     loss: LossKind = eqx.field(static=True, default=None)
@@ -41,11 +46,17 @@ class FitOptions(eqx.Module):
     atol: float | None = None
     max_steps: int = eqx.field(static=True, default=100)
     noise: float | None = eqx.field(static=True, default=None)
+    max_rotation_error: float | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         check_loss("FitOptions", self.loss)
         if self.noise is not None and not self.noise > 0:
             raise ValueError(f"FitOptions: noise must be positive or None, got {self.noise!r}")
+        if self.max_rotation_error is not None and not self.max_rotation_error > 0:
+            raise ValueError(
+                "FitOptions: max_rotation_error must be positive or None, got "
+                f"{self.max_rotation_error!r}"
+            )
         if self.solver not in ("levenberg_marquardt", "gauss_newton"):
             raise ValueError(
                 f"FitOptions: unknown solver {self.solver!r}; expected "

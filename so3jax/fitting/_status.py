@@ -13,19 +13,40 @@ A solver that stops on a small step has *converged*; that is not yet an answer. 
 6. where the noise level sigma is given (``FitOptions.noise``), the robust RMS residual,
    sqrt(median_i |r_i|^2 / m_d) with m_d the median of chi-squared with d degrees of
    freedom (the residual's dimension), is at most ``NOISE_FACTOR`` sigma:
-   ``residual_too_large`` otherwise (the data are not explained by the pose).
+   ``residual_too_large`` otherwise (the data are not explained by the pose),
+7. where a tolerance is given (``FitOptions.max_rotation_error``), the data single the
+   rotation out within it: ``UNCERTAINTY_FACTOR`` times the predicted RMS rotation
+   error is within the tolerance, and (pinhole cameras) no other local minimum of
+   ``solve_pnp`` farther than the tolerance, in front of the camera, costs less than
+   the fit's cost plus (``UNCERTAINTY_FACTOR`` sigma)^2 (a rival the data cannot rule
+   out at that many standard deviations). ``poorly_determined`` otherwise: a pose the
+   data fix only loosely, as 4 to 8 coplanar points at pixel noise, where the error
+   is often far larger than the noise suggests, or the minimum found is the wrong one
+   of two that explain the image equally well.
+
+The predicted RMS rotation error is sigma sqrt(tr C_ww), C = H^{-1} the Gauss-Newton
+covariance of the tangent (w, t) at the solution (H = J^T W J, the IRLS weights W of
+the loss), C_ww its rotation block: the root of E |w|^2 under the linearised model,
+in radians. sigma is ``FitOptions.noise`` where given, else estimated from the fit,
+sqrt(sum_i |r_i|^2 / (m - 6)) over the m residual coordinates of positive weight (with
+a robust loss the outliers inflate it: a conservative estimate; few degrees of
+freedom, as 2 for 4 points in an image, make it unreliable: give the noise there). A
+rank-deficient H gives an infinite error.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jax import Array
 
 from .._solvers.results import RESULTS
 from .._solvers.robust import RobustLoss
+from ._cholesky import factor
 
 # The robust RMS residual may be this many times the stated noise level: a residual of
 # one point in the image has sigma^2 chi^2(2) spread, and 3 sigma is far in the tail of
@@ -37,6 +58,10 @@ CHI2_MEDIAN = {2: 1.3862943611198906, 3: 2.3659738843753377}
 # absolute one at the rounding level of the residuals): equal minima reached along
 # different paths differ by rounding only.
 COST_MARGIN = 1e-4
+# A pose is determined within a tolerance when this many times its predicted RMS
+# rotation error is within it: for the worst case, an error along one direction, the
+# chance of exceeding 4 standard deviations is 6e-5.
+UNCERTAINTY_FACTOR = 4.0
 
 
 class PoseFit(eqx.Module):
@@ -50,13 +75,18 @@ class PoseFit(eqx.Module):
             points, or collinear ones), ``invalid_start`` (R0 is not a rotation; the
             solve started from its projection, and R is a rotation all the same),
             ``behind_camera`` (``fit_camera_pose``: a cheirality failure),
-            ``local_minimum`` (converged, but the closed-form pose costs less) or
+            ``local_minimum`` (converged, but the closed-form pose costs less),
             ``residual_too_large`` (converged, but the robust RMS residual exceeds
-            ``NOISE_FACTOR`` times ``FitOptions.noise``).
+            ``NOISE_FACTOR`` times ``FitOptions.noise``) or ``poorly_determined``
+            (converged, but ``UNCERTAINTY_FACTOR`` times ``rotation_error`` exceeds
+            ``FitOptions.max_rotation_error``).
         converged: whether the solver itself stopped on its tolerance, shape (...):
             necessary for ``success``, not sufficient.
         steps: iterations taken (residual evaluations).
         cost: final robust cost sum_i rho(w_i |r_i|^2).
+        rotation_error: the predicted RMS error of R in radians, sigma sqrt(tr C_ww)
+            from the Gauss-Newton covariance at the solution (module docstring); inf
+            where the data do not determine the rotation.
     """
 
     R: Array
@@ -65,6 +95,7 @@ class PoseFit(eqx.Module):
     converged: Array
     steps: Array
     cost: Array
+    rotation_error: Array
 
     @property
     def success(self) -> Array:
@@ -110,6 +141,28 @@ def robust_sigma(residual: Array, weights: Array) -> Array:
     return jnp.sqrt(jnp.nanmedian(squared) / CHI2_MEDIAN[residual.shape[-1]])
 
 
+def rotation_variance(hess: Array) -> Array:
+    """tr C_ww, the rotation block's trace of C = H^{-1} for a (6, 6) H in the tangent
+    order (w, t); inf where H is not positive definite (NaN stays NaN).
+
+    With the order (t, w) and H = L L^T, the trailing block of H^{-1} is Lw^{-T} Lw^{-1},
+    Lw the trailing 3x3 block of L, so its trace is |Lw^{-1}|_F^2. Cholesky takes square
+    roots of H's scale, so no product overflows the dtype."""
+    order = [3, 4, 5, 0, 1, 2]
+    L = factor(hess[jnp.array(order)][:, jnp.array(order)])
+    Lw = [row[3:] for row in L[3:]]
+    # Lw^{-1} column by column: forward substitution on the unit vectors.
+    total = jnp.zeros((), hess.dtype)
+    for col in range(3):
+        x: list[Array] = []
+        for i in range(3):
+            rhs = (1.0 if i == col else 0.0) - sum(Lw[i][p] * x[p] for p in range(i))
+            x.append(rhs / Lw[i][i])
+        total = total + sum(v * v for v in x)
+    finite = jnp.all(jnp.isfinite(hess))
+    return jnp.where(jnp.isnan(total) & finite, jnp.inf, total)
+
+
 def outcome(
     sol,
     *,
@@ -118,15 +171,21 @@ def outcome(
     geometric: Callable,
     cost: Callable,
     known_pose: tuple[Array, Array],
+    alternatives: tuple[Array, Array] | None,
     residual: Callable,
     weights: Array,
     noise: float | None,
+    max_rotation_error: float | None,
+    normal_equations: Callable,
     scale: Array,
 ) -> PoseFit:
     """The ``PoseFit`` of one solve, with the checks the solver cannot make itself.
 
-    ``known_pose`` is the closed-form estimate that certifies a local minimum, ``scale``
-    the magnitude of the observations (for the rounding margin of the cost)."""
+    ``known_pose`` is the closed-form estimate that certifies a local minimum,
+    ``alternatives`` other local minima (R (k, 3, 3), t (k, 3)) or None,
+    ``normal_equations(y) -> (half cost, J^T W r, J^T W J)`` those of the solver (for
+    the covariance), ``scale`` the magnitude of the observations (for the rounding
+    margin of the cost)."""
     R, t = sol.value
     result = RESULTS.promote(sol.result)
     converged = result == RESULTS.successful
@@ -140,13 +199,45 @@ def outcome(
         (geometric(R, t), RESULTS.behind_camera),
         (~beaten, RESULTS.local_minimum),
     ]
+    r = residual((R, t))
     if noise is not None:
-        sigma = robust_sigma(residual((R, t)), weights)
+        sigma = robust_sigma(r, weights)
         checks.append((sigma <= NOISE_FACTOR * noise, RESULTS.residual_too_large))
+    sigma = _noise_level(r, weights, noise)
+    rotation_error = sigma * jnp.sqrt(rotation_variance(normal_equations((R, t))[2]))
+    if max_rotation_error is not None:
+        determined_within = UNCERTAINTY_FACTOR * rotation_error <= max_rotation_error
+        if alternatives is not None:
+            rivals = _rivals(alternatives, (R, t), max_rotation_error, geometric, cost)
+            limit = final_cost + (UNCERTAINTY_FACTOR * sigma) ** 2
+            determined_within = determined_within & ~jnp.any(rivals <= limit)
+        checks.append((determined_within, RESULTS.poorly_determined))
     # The first failed check wins: apply them from the last to the first.
     for ok, failure in reversed(checks):
         demoted = RESULTS.where(ok, result, failure)
         result = RESULTS.where(converged, demoted, result)
     result = RESULTS.where(start_ok, result, RESULTS.invalid_start)
     result = RESULTS.where(determined, result, RESULTS.underdetermined)
-    return PoseFit(R, t, result, converged, sol.stats["num_steps"], final_cost)
+    steps = sol.stats["num_steps"]
+    return PoseFit(R, t, result, converged, steps, final_cost, rotation_error)
+
+
+def _noise_level(residual: Array, weights: Array, noise: float | None) -> Array:
+    """sigma: the given noise level, or the estimate from (n, d) residuals at the
+    solution (module docstring)."""
+    if noise is not None:
+        return jnp.asarray(noise, residual.dtype)
+    m = residual.shape[-1] * jnp.sum(weights > 0)
+    dof = jnp.maximum(m - 6, 1).astype(residual.dtype)
+    return jnp.sqrt(jnp.sum(jnp.where(weights[:, None] > 0, residual * residual, 0)) / dof)
+
+
+def _rivals(alternatives, fit, tolerance: float, geometric: Callable, cost: Callable) -> Array:
+    """The costs of the alternatives that are more than ``tolerance`` (radians) from the
+    fitted rotation and pass the geometric check; inf for the others."""
+    R_alt, t_alt = alternatives
+    # tr(R^T R_alt) = 1 + 2 cos(angle between them).
+    apart = jnp.einsum("ij,kij->k", fit[0], R_alt) < 1 + 2 * math.cos(tolerance)
+    valid = apart & jax.vmap(geometric)(R_alt, t_alt)
+    costs = jax.vmap(lambda R, t: cost((R, t)))(R_alt, t_alt)
+    return jnp.where(valid & jnp.isfinite(costs), costs, jnp.inf)
