@@ -78,8 +78,9 @@ class PoseFit(eqx.Module):
             ``local_minimum`` (converged, but the closed-form pose costs less),
             ``residual_too_large`` (converged, but the robust RMS residual exceeds
             ``NOISE_FACTOR`` times ``FitOptions.noise``) or ``poorly_determined``
-            (converged, but ``UNCERTAINTY_FACTOR`` times ``rotation_error`` exceeds
-            ``FitOptions.max_rotation_error``).
+            (converged, but the data do not fix the rotation within
+            ``FitOptions.max_rotation_error``: ``UNCERTAINTY_FACTOR`` times
+            ``rotation_error`` exceeds it, or a rival pose costs about as little).
         converged: whether the solver itself stopped on its tolerance, shape (...):
             necessary for ``success``, not sufficient.
         steps: iterations taken (residual evaluations).
