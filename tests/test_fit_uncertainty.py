@@ -14,7 +14,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from so3jax import fitting
-from so3jax.fitting._status import UNCERTAINTY_FACTOR, rotation_variance
+from so3jax.fitting._status import UNCERTAINTY_FACTOR, _chi2_lower_quantile, rotation_variance
 
 from helpers import rotation_angle_error
 
@@ -92,6 +92,16 @@ def test_rotation_variance_is_the_trace_of_the_inverse_block():
     assert np.isnan(float(rotation_variance(nan)))
 
 
+def test_chi2_lower_quantile_is_a_lower_bound_close_for_many_points():
+    from scipy.stats import chi2
+
+    k = np.arange(2, 400, dtype=np.float64)
+    approx = np.asarray(_chi2_lower_quantile(k))
+    exact = chi2.ppf(0.01, k)
+    assert np.all(approx <= exact)
+    assert np.all(approx[k >= 14] >= 0.99 * exact[k >= 14])
+
+
 def test_camera_rotation_error_is_the_finite_difference_covariance():
     d = fitting.synthetic_pnp_problems(np.random.default_rng(3), 4, 8, 1.0, tuple(K))
     for noise in (1.0, None):
@@ -151,6 +161,11 @@ def test_max_rotation_error_leaves_no_wrong_success_on_planar_targets(n):
         assert np.mean(np.asarray(plain.success) & (degrees(plain.R, R) > 5.0)) > 0.1
     else:
         assert ok.mean() > 0.5
+    # Without the noise stated, its estimate rests on 2n - 6 degrees of freedom: the test
+    # takes its 99% upper bound, and stays free of wrong successes.
+    estimated = fitting.FitOptions(max_rotation_error=TOLERANCE)
+    unknown = fitting.fit_camera_pose(X, uv, fitting.pinhole, K, options=estimated)
+    assert not np.any(np.asarray(unknown.success) & (degrees(unknown.R, R) > 5.0))
     flagged = np.asarray(fit.result == fitting.RESULTS.poorly_determined)
     # Every fit that is not a success here is one the tolerance rejected.
     assert np.array_equal(flagged | ok, np.asarray(plain.success))

@@ -33,8 +33,9 @@ class FitOptions(eqx.Module):
         max_rotation_error: a tolerance on the rotation in radians, or None. Given, a
             converged fit succeeds only if ``UNCERTAINTY_FACTOR`` (4) times its
             predicted RMS rotation error (``PoseFit.rotation_error``, at ``noise``
-            where given) is within it, ``poorly_determined`` otherwise: the way to
-            never call a loosely determined pose a success.
+            where given, else at the 99% upper bound of the estimated noise) is
+            within it and no rival pose is about as cheap, ``poorly_determined``
+            otherwise: the way to never call a loosely determined pose a success.
     """
 
     loss: LossKind = eqx.field(static=True, default=None)

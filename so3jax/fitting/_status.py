@@ -29,8 +29,10 @@ covariance of the tangent (w, t) at the solution (H = J^T W J, the IRLS weights 
 the loss), C_ww its rotation block: the root of E |w|^2 under the linearised model,
 in radians. sigma is ``FitOptions.noise`` where given, else estimated from the fit,
 sqrt(sum_i |r_i|^2 / (m - 6)) over the m residual coordinates of positive weight (with
-a robust loss the outliers inflate it: a conservative estimate; few degrees of
-freedom, as 2 for 4 points in an image, make it unreliable: give the noise there). A
+a robust loss the outliers inflate it: a conservative estimate). An estimated sigma
+rests on m - 6 degrees of freedom only (2 for 4 points in an image), so the tolerance
+test uses its one-sided 99% upper confidence bound instead, sqrt(RSS / chi2_{m-6}(0.01)):
+with few points and no stated noise, a fit is rarely called well determined. A
 rank-deficient H gives an infinite error.
 """
 
@@ -204,13 +206,14 @@ def outcome(
     if noise is not None:
         sigma = robust_sigma(r, weights)
         checks.append((sigma <= NOISE_FACTOR * noise, RESULTS.residual_too_large))
-    sigma = _noise_level(r, weights, noise)
-    rotation_error = sigma * jnp.sqrt(rotation_variance(normal_equations((R, t))[2]))
+    sigma, sigma_bound = _noise_level(r, weights, noise)
+    spread = jnp.sqrt(rotation_variance(normal_equations((R, t))[2]))
+    rotation_error = sigma * spread
     if max_rotation_error is not None:
-        determined_within = UNCERTAINTY_FACTOR * rotation_error <= max_rotation_error
+        determined_within = UNCERTAINTY_FACTOR * sigma_bound * spread <= max_rotation_error
         if alternatives is not None:
             rivals = _rivals(alternatives, (R, t), max_rotation_error, geometric, cost)
-            limit = final_cost + (UNCERTAINTY_FACTOR * sigma) ** 2
+            limit = final_cost + (UNCERTAINTY_FACTOR * sigma_bound) ** 2
             determined_within = determined_within & ~jnp.any(rivals <= limit)
         checks.append((determined_within, RESULTS.poorly_determined))
     # The first failed check wins: apply them from the last to the first.
@@ -223,14 +226,28 @@ def outcome(
     return PoseFit(R, t, result, converged, steps, final_cost, rotation_error)
 
 
-def _noise_level(residual: Array, weights: Array, noise: float | None) -> Array:
-    """sigma: the given noise level, or the estimate from (n, d) residuals at the
-    solution (module docstring)."""
+def _noise_level(residual: Array, weights: Array, noise: float | None) -> tuple[Array, Array]:
+    """(sigma, an upper bound of it for the tolerance test): the given noise level
+    twice, or the estimate from (n, d) residuals at the solution (module docstring)
+    and its one-sided 99% upper confidence bound, sqrt(RSS / chi2_k(0.01))."""
     if noise is not None:
-        return jnp.asarray(noise, residual.dtype)
+        sigma = jnp.asarray(noise, residual.dtype)
+        return sigma, sigma
     m = residual.shape[-1] * jnp.sum(weights > 0)
     dof = jnp.maximum(m - 6, 1).astype(residual.dtype)
-    return jnp.sqrt(jnp.sum(jnp.where(weights[:, None] > 0, residual * residual, 0)) / dof)
+    rss = jnp.sum(jnp.where(weights[:, None] > 0, residual * residual, 0))
+    return jnp.sqrt(rss / dof), jnp.sqrt(rss / _chi2_lower_quantile(dof))
+
+
+def _chi2_lower_quantile(k: Array) -> Array:
+    """The 1% quantile of chi-squared with k >= 2 degrees of freedom, by Wilson and
+    Hilferty's cube, floored at 1e-3 k. It is below the exact one (0.0029 for k = 2,
+    exact 0.0201; 2.512 for k = 10, exact 2.558; within 1% from k = 14): a smaller
+    quantile only makes the bound more conservative."""
+    z = -2.3263478740408408  # the standard normal's 1% quantile
+    c = 2 / (9 * k)
+    cube = jnp.maximum(1 - c + z * jnp.sqrt(c), 0.1)
+    return jnp.maximum(k * cube**3, 1e-3 * k)
 
 
 def _rivals(alternatives, fit, tolerance: float, geometric: Callable, cost: Callable) -> Array:
