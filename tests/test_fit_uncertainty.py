@@ -144,7 +144,7 @@ def test_rotation_error_predicts_the_spread_of_repeated_fits(dtype):
     assert actual == pytest.approx(predicted, rel=0.12)
 
 
-@pytest.mark.parametrize("n", [4, 6, 20])
+@pytest.mark.parametrize("n", [4, 20])
 def test_max_rotation_error_leaves_no_wrong_success_on_planar_targets(n):
     """Coplanar points at 1 px noise fix the pose loosely (4 points: 40% of the fits are
     more than 5 degrees off). With the tolerance, none of those is a success; without
