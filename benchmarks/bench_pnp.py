@@ -2,9 +2,10 @@
 
 Problems (NumPy float64 ground truth, pinhole K = (500, 500, 320, 240), 640 x 480
 image, 1 px Gaussian noise): *general* scenes are ``fitting.synthetic_pnp_problems``
-(points uniform in a 2 x 2 x 2 box at depth 4 to 6); *planar* scenes put the points
-uniformly on a 2 x 2 square whose centre is at depth 5 to 6 (within 0.2 of the optical
-axis) and whose normal is tilted up to 60 degrees from it, all inside the image. The
+(points uniform in a 2 x 2 x 2 box at depth 4 to 6); *planar* scenes are
+``fitting.synthetic_planar_pnp_problems`` (points uniform on a 2 x 2 square whose centre
+is at depth 5 to 6, within 0.2 of the optical axis, and whose normal is tilted up to 60
+degrees from it, all inside the image). The
 pose is Haar-random, t ~ N(0, I). Outliers: exactly round(fraction n) matches per
 problem replaced by uniform random pixels in the image.
 
@@ -125,47 +126,12 @@ ORACLE = "oracle: OpenCV LM from the truth, inliers"
 # ---------------------------------------------------------------------------
 
 
-def _haar(rng: np.random.Generator, batch: int) -> np.ndarray:
-    q = rng.normal(size=(batch, 4))
-    q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q.T
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
-
-
-def _planar(rng: np.random.Generator, batch: int, n: int) -> dict:
-    """Points on a tilted 2 x 2 square before the camera (all of them inside the image)."""
-    R = _haar(rng, batch)
-    t = rng.normal(size=(batch, 3))
-    centre = rng.uniform([-0.2, -0.2, 5.0], [0.2, 0.2, 6.0], size=(batch, 3))
-    tilt = np.radians(rng.uniform(0.0, 60.0, size=batch))
-    azimuth = rng.uniform(0.0, 2 * np.pi, size=batch)
-    normal = np.stack(
-        [np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)], -1
-    )
-    e1 = np.cross(normal, rng.normal(size=(batch, 3)))
-    e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
-    e2 = np.cross(normal, e1)
-    ab = rng.uniform(-1.0, 1.0, size=(batch, n, 2))
-    P_cam = centre[:, None] + ab[..., :1] * e1[:, None] + ab[..., 1:] * e2[:, None]
-    X = np.einsum("bji,bnj->bni", R, P_cam - t[:, None, :])
-    uv = P_cam[..., :2] / P_cam[..., 2:] * K[:2] + K[2:]
-    return {"X": X, "uv": uv, "R": R, "t": t}
-
-
 def problems(scene: str, n: int, outliers: float, batch: int, seed: int) -> dict:
     rng = np.random.default_rng(seed)
-    if scene == "general":
-        p = fitting.synthetic_pnp_problems(rng, batch, n, noise_px=0.0, intrinsics=tuple(K))
-        d = {"X": p.X, "uv": p.uv, "R": p.R, "t": p.t}
-    else:
-        d = _planar(rng, batch, n)
+    general = scene == "general"
+    make = fitting.synthetic_pnp_problems if general else fitting.synthetic_planar_pnp_problems
+    p = make(rng, batch, n, noise_px=0.0, intrinsics=tuple(K))
+    d = {"X": p.X, "uv": p.uv, "R": p.R, "t": p.t}
     d["uv"] = d["uv"] + rng.normal(size=d["uv"].shape)
     m = int(round(outliers * n))
     inlier = np.ones((batch, n), bool)

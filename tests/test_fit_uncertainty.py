@@ -28,25 +28,9 @@ def degrees(R1, R2) -> np.ndarray:
     return np.degrees(rotation_angle_error(np.asarray(R1, np.float64), np.asarray(R2, np.float64)))
 
 
-def planar_problems(rng: np.random.Generator, batch: int, n: int, noise_px: float = 1.0):
-    """Points on a 2 x 2 square 5-6 units before the camera, tilted up to 60 degrees."""
-    R = Rotation.random(batch, random_state=rng).as_matrix()
-    t = rng.normal(size=(batch, 3))
-    centre = rng.uniform([-0.2, -0.2, 5.0], [0.2, 0.2, 6.0], size=(batch, 3))
-    tilt = np.radians(rng.uniform(0.0, 60.0, size=batch))
-    azimuth = rng.uniform(0.0, 2 * np.pi, size=batch)
-    normal = np.stack(
-        [np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)], -1
-    )
-    e1 = np.cross(normal, rng.normal(size=(batch, 3)))
-    e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
-    e2 = np.cross(normal, e1)
-    ab = rng.uniform(-1.0, 1.0, size=(batch, n, 2))
-    P_cam = centre[:, None] + ab[..., :1] * e1[:, None] + ab[..., 1:] * e2[:, None]
-    X = np.einsum("bji,bnj->bni", R, P_cam - t[:, None, :])
-    uv = P_cam[..., :2] / P_cam[..., 2:] * K[:2] + K[2:]
-    uv = uv + rng.normal(scale=noise_px, size=uv.shape)
-    return X, uv, R, t
+def planar_problems(rng: np.random.Generator, batch: int, n: int):
+    d = fitting.synthetic_planar_pnp_problems(rng, batch, n, 1.0, tuple(K))
+    return d.X, d.uv, d.R, d.t
 
 
 def _reprojection(R, t, X, uv):

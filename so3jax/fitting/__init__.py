@@ -25,6 +25,7 @@ from ._data import bal_pose_problems as bal_pose_problems  # noqa: E402
 from ._data import load_bal as load_bal  # noqa: E402
 from ._data import rotate_about_axis as rotate_about_axis  # noqa: E402
 from ._data import start_about_centroid as start_about_centroid  # noqa: E402
+from ._data import synthetic_planar_pnp_problems as synthetic_planar_pnp_problems  # noqa: E402
 from ._data import synthetic_pnp_problems as synthetic_pnp_problems  # noqa: E402
 from ._data import synthetic_rigid_problems as synthetic_rigid_problems  # noqa: E402
 from ._fit import fit_camera_pose as fit_camera_pose  # noqa: E402

@@ -108,6 +108,46 @@ def synthetic_pnp_problems(
     return PnPProblems(X, uv, R, t, K)
 
 
+def synthetic_planar_pnp_problems(
+    rng: np.random.Generator,
+    batch: int,
+    n: int,
+    noise_px: float = 1.0,
+    intrinsics: tuple[float, float, float, float] = (500.0, 500.0, 320.0, 240.0),
+) -> PnPProblems:
+    """Points uniform on a 2 x 2 square before a pinhole camera: its centre at depth 5
+    to 6 within 0.2 of the optical axis, its normal tilted up to 60 degrees from it (a
+    planar target, all of it in a 640 x 480 image at the default intrinsics). The pose
+    is Haar-random, t ~ N(0, I); ``noise_px = 0`` draws no noise.
+
+    Examples:
+        >>> d = fitting.synthetic_planar_pnp_problems(np.random.default_rng(0), 2, 4)
+        >>> P = np.einsum("bij,bnj->bni", d.R, d.X) + d.t[:, None]
+        >>> spread = np.linalg.svd(P[0] - P[0].mean(0), compute_uv=False)
+        >>> print(d.X.shape, bool(spread[2] < 1e-5 * spread[0]))  # coplanar
+        (2, 4, 3) True
+    """
+    R = _haar_rotations(rng, batch)
+    t = rng.normal(size=(batch, 3))
+    centre = rng.uniform([-0.2, -0.2, 5.0], [0.2, 0.2, 6.0], size=(batch, 3))
+    tilt = np.radians(rng.uniform(0.0, 60.0, size=batch))
+    azimuth = rng.uniform(0.0, 2 * np.pi, size=batch)
+    normal = np.stack(
+        [np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), np.cos(tilt)], -1
+    )
+    e1 = np.cross(normal, rng.normal(size=(batch, 3)))
+    e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
+    e2 = np.cross(normal, e1)
+    ab = rng.uniform(-1.0, 1.0, size=(batch, n, 2))
+    P_cam = centre[:, None] + ab[..., :1] * e1[:, None] + ab[..., 1:] * e2[:, None]
+    X = np.einsum("bji,bnj->bni", R, P_cam - t[:, None, :])
+    K = np.asarray(intrinsics, np.float64)
+    uv = P_cam[..., :2] / P_cam[..., 2:] * K[:2] + K[2:]
+    if noise_px:
+        uv = uv + noise_px * rng.normal(size=(batch, n, 2))
+    return PnPProblems(X, uv, R, t, K)
+
+
 def start_about_centroid(
     rng: np.random.Generator, X: np.ndarray, R: np.ndarray, t: np.ndarray, degrees: float
 ) -> tuple[np.ndarray, np.ndarray]:
