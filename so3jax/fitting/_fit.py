@@ -34,7 +34,7 @@ from .._solvers.results import RESULTS
 from .._solvers.robust import RobustLoss
 from ._lie import LieGaussNewton, LieLevenbergMarquardt
 from ._options import FitOptions
-from ._pnp import solve_pnp_with_alternatives
+from ._pnp import KEPT, solve_pnp_with_alternatives
 from ._residuals import (
     Reprojection,
     default_in_front,
@@ -251,8 +251,23 @@ def _centroid_start(X: Array, R0: Array) -> Array:
     return jnp.stack([0 * radius, 0 * radius, 3 * radius]) - so3.apply(R0, centroid)
 
 
+def _uncertified(R0: Array, t0: Array) -> tuple[tuple[Array, Array], tuple[Array, Array]]:
+    """The start in place of the closed form and its alternatives (same shapes): a fit
+    from it never ends above it, so it certifies nothing and flags nothing."""
+    return (R0, t0), (jnp.broadcast_to(R0, (KEPT, 3, 3)), jnp.broadcast_to(t0, (KEPT, 3)))
+
+
 @eqx.filter_jit
-def _fit_camera(X, uv, project, camera, R0, t0, weights, in_front, options: FitOptions) -> PoseFit:
+def fit_camera_prepared(
+    X, uv, project, camera, R0, t0, weights, in_front, options: FitOptions, certify=None
+) -> PoseFit:
+    """``fit_camera_pose`` on checked inputs of one dtype (the camera too).
+
+    ``certify``: None (always), or a traced scalar bool, for fits from a given start
+    (R0 and t0) whose status matters only when it is true: the closed form, which
+    certifies the status and costs more than the fit itself, then runs only on those
+    calls (``lax.cond``). RANSAC's local optimisation refits twice and returns the
+    second."""
     dtype = X.dtype
     residual = Reprojection(project)
     solver = _solver(options, dtype, residual.normal_equations)
@@ -264,7 +279,16 @@ def _fit_camera(X, uv, project, camera, R0, t0, weights, in_front, options: FitO
             # The globally correct closed form: the default start, and the pose that a
             # converged fit from another start must not cost more than.
             xy = normalised_coordinates(uv, camera)
-            known, alternatives = solve_pnp_with_alternatives(X, xy, weights)
+            if certify is None or R0 is None or t0 is None:
+                known, alternatives = solve_pnp_with_alternatives(X, xy, weights)
+            else:
+                known, alternatives = jax.lax.cond(
+                    certify,
+                    lambda *_: solve_pnp_with_alternatives(X, xy, weights),
+                    _uncertified,
+                    R0,
+                    t0,
+                )
             if R0 is None:
                 R0, t0 = known[0], known[1] if t0 is None else t0
         R0 = so3.identity(dtype=dtype) if R0 is None else R0
@@ -377,6 +401,6 @@ def fit_camera_pose(
     if camera is not None:
         camera = jax.tree_util.tree_map(lambda c: jnp.asarray(c).astype(dtype), camera)
     in_front = default_in_front(project) if in_front is None else in_front
-    fit = _fit_camera(X.astype(dtype), uv.astype(dtype), project, camera, R0, t0, weights,
-                      in_front, options)  # fmt: skip
+    fit = fit_camera_prepared(X.astype(dtype), uv.astype(dtype), project, camera, R0, t0,
+                              weights, in_front, options)  # fmt: skip
     return _cast(fit, out_dtype)

@@ -46,14 +46,14 @@ from ._pnp_search import flat, newton, search, solve3
 _SEARCH_STEPS = 15
 # Eigenvectors of Omega (smallest eigenvalues first) whose projections start the search.
 _STARTS = 9
-# After _SCREEN_STEPS steps from all 2 * _STARTS starts only the _KEPT best go on (those
+# After _SCREEN_STEPS steps from all 2 * _STARTS starts only the KEPT best go on (those
 # in front of the camera first, one per basin: a candidate within _SAME_BASIN of a better
 # one ranks last). Most starts share a basin; a planar scene has two basins in front
 # and their twins behind (equal error: R Rz(pi), -t). Against all starts run to the end
 # (8,000 noisy problems per kind): the same minimum or a lower one on general scenes and
 # planar ones of 8 or more points; a higher one on 2-7 of the planar 4-6 point ones.
 _SCREEN_STEPS = 3
-_KEPT = 8
+KEPT = 8
 _SAME_BASIN = math.radians(5)
 # A scene is planar for the starts when its smallest spread is below this share of its
 # total; then the _PLANE_STARTS nearest eigenvectors (+-) also start completed in the plane.
@@ -161,7 +161,7 @@ def solve_pnp_one(X: Array, xy: Array, w: Array) -> tuple[Array, Array]:
 def solve_pnp_with_alternatives(
     X: Array, xy: Array, w: Array
 ) -> tuple[tuple[Array, Array], tuple[Array, Array]]:
-    """(``solve_pnp_one``'s pose, the _KEPT distinct candidates it was chosen from as
+    """(``solve_pnp_one``'s pose, the KEPT distinct candidates it was chosen from as
     (R (k, 3, 3), t (k, 3)), without derivatives): other local minima of the error, for
     telling whether the data single out one pose (``fitting._status``)."""
     dtype = X.dtype
@@ -211,7 +211,7 @@ def solve_pnp_with_alternatives(
     sg = jax.lax.stop_gradient
     R, cost = search(starts, omega_c, _SCREEN_STEPS, newton=False)
     visible = _visible(_in_camera(R, T, Xs, rows=(2,))[0], w)
-    kept = jnp.argsort(_screen_rank(R, cost, visible))[:_KEPT]
+    kept = jnp.argsort(_screen_rank(R, cost, visible))[:KEPT]
     R, _ = search(R[kept], omega_c, _SEARCH_STEPS - _SCREEN_STEPS, newton=True)
     points = _in_camera(R, T, Xs)
     error = _object_error(points, u, w)

@@ -28,10 +28,10 @@ import so3jax as so3
 
 from .._solvers.checks import batch_shape, check_same_count, check_trailing, work_dtype
 from .._solvers.results import RESULTS
-from ._fit import fit_camera_pose, fit_rigid
+from ._fit import fit_camera_prepared, fit_rigid
 from ._options import FitOptions
 from ._p3p import p3p_one
-from ._residuals import normalised_coordinates, pinhole
+from ._residuals import normalised_coordinates, pinhole, pinhole_in_front
 from ._sampling import pooled_search
 from ._status import PoseFit
 
@@ -83,19 +83,20 @@ def _locally_optimise(
     R: Array,
     t: Array,
     score: Callable[[Array, Array], tuple[Array, Array, Array]],
-    refit: Callable[[Array, Array, Array], PoseFit],
+    refit: Callable[[Array, Array, Array, Array], PoseFit],
     min_inliers: Array,
 ) -> tuple[PoseFit, Array]:
     """Refit on the inliers of the batch of poses (R, t), keep what scores better, and
     end with a refit on the inliers of the kept pose."""
     cost, _, mask = score(R, t)
-    blank = jax.eval_shape(refit, R, t, mask)
+    blank = jax.eval_shape(refit, R, t, mask, jnp.array(True))
     fit = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), blank)
 
-    def step(_, carry):
+    def step(i, carry):
         R, t, cost, _ = carry
         _, _, mask = score(R, t)
-        fit = refit(R, t, mask)
+        # Only the last refit's status is returned: the others skip its certificate.
+        fit = refit(R, t, mask, i == _REFITS - 1)
         new_cost, _, _ = score(fit.R, fit.t)
         better = new_cost <= cost
         R = jnp.where(better[:, None, None], fit.R, R)
@@ -161,9 +162,9 @@ def _ransac_camera(
         (slots,) = jnp.nonzero(valid, size=keep, fill_value=0)
         return R[slots], t[slots], valid[slots] & (jnp.arange(keep) < jnp.sum(valid))
 
-    def refit(R, t, mask):
-        return fit_camera_pose(X, uv, pinhole, camera, R, t, weights=mask.astype(X.dtype),
-                               options=options)  # fmt: skip
+    def refit(R, t, mask, certify):
+        return fit_camera_prepared(X, uv, pinhole, camera, R, t, mask.astype(X.dtype),
+                           pinhole_in_front, options, certify)  # fmt: skip
 
     data = (X, uv, normalised_coordinates(uv, camera))
     return _estimate(keys, data, residuals, hypothesize, refit, threshold * threshold,
@@ -185,7 +186,8 @@ def _ransac_rigid(
         valid = jnp.all(jnp.isfinite(R), axis=(-2, -1)) & jnp.all(jnp.isfinite(t), axis=-1)
         return R, t, valid
 
-    def refit(R, t, mask):
+    def refit(R, t, mask, certify):
+        del certify  # the rigid fit's certificate (Kabsch) costs little
         return fit_rigid(P, Q, R, t, weights=mask.astype(P.dtype), options=options)
 
     return _estimate(keys, (P, Q), residuals, hypothesize, refit, threshold * threshold,
