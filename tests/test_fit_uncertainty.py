@@ -8,6 +8,7 @@ fits under fresh noise, the ground truth of synthetic problems, and OpenCV's IPP
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -191,3 +192,18 @@ def test_max_rotation_error_option_is_checked():
         fitting.FitOptions(max_rotation_error=0.0)
     with pytest.raises(ValueError, match="max_rotation_error must be positive"):
         fitting.FitOptions(max_rotation_error=-1.0)
+    with pytest.raises(ValueError, match="max_rotation_error must be positive"):
+        fitting.FitOptions(max_rotation_error=float("nan"))
+    with pytest.raises(ValueError, match="FitOptions: noise must be a number or None"):
+        fitting.FitOptions(noise="1 px")
+
+
+def test_numpy_scalars_in_static_options_are_floats():
+    # np.radians gives a NumPy scalar: as a static field equinox would warn that an
+    # array is static, and it would hash apart from the equal float.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        given = fitting.FitOptions(noise=np.float32(1.0), max_rotation_error=np.radians(5.0))
+    assert type(given.noise) is float and type(given.max_rotation_error) is float
+    plain = fitting.FitOptions(noise=1.0, max_rotation_error=math.radians(5.0))
+    assert given == plain and hash(given) == hash(plain)

@@ -14,9 +14,15 @@ import pytest
 from numpy.typing import ArrayLike
 from scipy.spatial.transform import Rotation
 
-from so3jax.fitting._data import synthetic_pnp_problems, synthetic_rigid_problems
+from so3jax.fitting import RESULTS, FitOptions
+from so3jax.fitting._data import (
+    synthetic_planar_pnp_problems,
+    synthetic_pnp_problems,
+    synthetic_rigid_problems,
+)
 from so3jax.fitting._p3p import p3p
 from so3jax.fitting._ransac import ransac_camera_pose, ransac_rigid
+from so3jax.fitting._status import UNCERTAINTY_FACTOR
 
 SEED = 20261216
 K = np.array([500.0, 500.0, 320.0, 240.0])
@@ -250,6 +256,26 @@ def test_ransac_camera_pose_no_wrong_success_on_few_points():
     wrong = success & (_angle_deg(out.fit.R, d.R) > 5.0)
     assert wrong.sum() == 0
     assert success.mean() > 0.9
+
+
+def test_ransac_status_carries_the_closed_form_certificate():
+    """Only the last refit of the local optimisation is certified, and it must be: on
+    planar targets of 6 points with the noise and a tolerance of 30 degrees stated,
+    some fits are ``poorly_determined`` by a rival pose (the target's second pose)
+    although their own spread is within the tolerance. The rivals are the closed
+    form's other minima on the final inliers, which an uncertified refit lacks."""
+    rng = np.random.default_rng(SEED + 9)
+    d = synthetic_planar_pnp_problems(rng, 300, 6)
+    tolerance = float(np.radians(30.0))
+    options = FitOptions(noise=1.0, max_rotation_error=tolerance)
+    out = ransac_camera_pose(jax.random.key(6), d.X, d.uv, K, options=options)
+    flagged = np.asarray(out.fit.result == RESULTS.poorly_determined)
+    narrow = UNCERTAINTY_FACTOR * np.asarray(out.fit.rotation_error) <= tolerance
+    by_rival = flagged & narrow
+    assert by_rival.sum() >= 5, by_rival.sum()
+    success = np.asarray(out.fit.success)
+    assert not (success & (_angle_deg(out.fit.R, d.R) > 30.0)).any()
+    assert success.mean() > 0.5
 
 
 def test_ransac_rigid_with_half_outliers():

@@ -9,6 +9,21 @@ import equinox as eqx
 from .._solvers.robust import LossKind, check_loss
 
 
+def _number_or_none(name: str):
+    """A converter to a Python float: a NumPy scalar as a static field would be taken for
+    an array (equinox warns), and would hash apart from the equal float."""
+
+    def convert(x):
+        if x is None:
+            return None
+        try:
+            return float(x)
+        except (TypeError, ValueError):
+            raise ValueError(f"FitOptions: {name} must be a number or None, got {x!r}") from None
+
+    return convert
+
+
 class FitOptions(eqx.Module):
     """Options of ``fit_rigid`` and ``fit_camera_pose`` (immutable; hashable, so that a
     repeated call with equal options reuses the compiled solver).
@@ -46,8 +61,10 @@ class FitOptions(eqx.Module):
     rtol: float | None = None
     atol: float | None = None
     max_steps: int = eqx.field(static=True, default=100)
-    noise: float | None = eqx.field(static=True, default=None)
-    max_rotation_error: float | None = eqx.field(static=True, default=None)
+    noise: float | None = eqx.field(static=True, default=None, converter=_number_or_none("noise"))
+    max_rotation_error: float | None = eqx.field(
+        static=True, default=None, converter=_number_or_none("max_rotation_error")
+    )
 
     def __check_init__(self):
         check_loss("FitOptions", self.loss)

@@ -52,8 +52,12 @@ _STARTS = 9
 # and their twins behind (equal error: R Rz(pi), -t). Against all starts run to the end
 # (8,000 noisy problems per kind): the same minimum or a lower one on general scenes and
 # planar ones of 8 or more points; a higher one on 2-7 of the planar 4-6 point ones.
+# Four kept cost a fifth less than eight and, against eight kept and 40 steps (2,000
+# problems per kind), end elsewhere as often as eight do (planar 4 points: 5 against 4
+# problems; 8 points: 1 and 1; none on general scenes of 4-100 points or planar 6 and
+# 20); fit_camera_pose's wrong-success census (10,000 per kind) is unchanged with them.
 _SCREEN_STEPS = 3
-KEPT = 8
+KEPT = 4
 _SAME_BASIN = math.radians(5)
 # A scene is planar for the starts when its smallest spread is below this share of its
 # total; then the _PLANE_STARTS nearest eigenvectors (+-) also start completed in the plane.
