@@ -10,7 +10,9 @@ function whose arrays are annotated, builds inputs from the annotation itself:
 - valid inputs must pass the checks (arguments and result): batch shapes () and
   (3, 1, 2, 1), broadcasting leading axes (batches (3, 1, 2, 1) and (2, 4)),
   float64 / float32 / int, and under ``jax.jit`` (half precision is covered by
-  test_transforms.py);
+  test_transforms.py); one eager call per function, the other cases traced
+  (``jax.eval_shape``, ``jit(...).lower``): the checks run on the traced shapes and
+  dtypes alike, and nothing else compiles;
 - an input with a wrong trailing shape must be stopped by the annotation
   (``TypeCheckError``), which shows that the checks are live and that the annotated
   trailing shapes are the ones ``prepare`` enforces.
@@ -98,16 +100,24 @@ SCRIPT = textwrap.dedent(
         # Batched: all (3, 1, 2, 1), or, where the arguments broadcast, mixed batches.
         batched = [(3, 1, 2, 1)] + [(2, 4) if broadcasting else (3, 1, 2, 1)] * (len(arrays) - 1)
         cases = [[()] * len(arrays), batched]
+        # One eager call with NumPy inputs; the other cases are traced only
+        # (jax.eval_shape: the checks see the same shapes and dtypes, nothing compiles).
+        def traced(**kw):
+            return jax.eval_shape(lambda a: fn(**a, **others), kw)
+
         try:
-            for batches in cases:
+            for batches, call in zip(cases, (fn, traced)):
                 args = {n: value(core, b) for (n, core, _), b in zip(arrays, batches)}
-                fn(**args, **others)
+                if call is fn:
+                    fn(**args, **others)
+                else:
+                    traced(**args)
             args = {n: value(core, (2,)) for n, core, _ in arrays}
             for dtype in (jnp.float32,):  # the cases above are float64
-                fn(**{n: jnp.asarray(a, dtype) for n, a in args.items()}, **others)
+                traced(**{n: jnp.asarray(a, dtype) for n, a in args.items()})
             ints = {n: np.ones(core, dtype=np.int32) for n, core, _ in arrays}
-            fn(**ints, **others)
-            jax.jit(lambda a: fn(**a, **others))(args)
+            traced(**ints)
+            jax.jit(lambda a: fn(**a, **others)).lower(args)
         except Exception as e:  # reported to the test
             failures.append(f"{qualname} valid input: {type(e).__name__}: {str(e)[:400]}")
             continue
