@@ -27,6 +27,7 @@ is the implicit-function one of the minimiser (eigenvectors are never differenti
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -305,18 +306,30 @@ def solve_pnp(
     check_same_count(name, ("X", X, -2), ("xy", xy, -2))
     out_dtype, dtype = work_dtype(name, X, xy)
     n = X.shape[-2]
-    if weights is None:
-        w = jnp.ones((n,), dtype)
-    else:
+    w = None
+    if weights is not None:
         w = jnp.asarray(weights)
         check_trailing(name, "weights", w, (n,))
-        w = w.astype(dtype)
-    batch = batch_shape(name, [("X", X, 2), ("xy", xy, 2), ("weights", w, 1)])
+    named = [("X", X, 2), ("xy", xy, 2)] + ([] if w is None else [("weights", w, 1)])
+    batch = batch_shape(name, named)
     # Flattened before the compiled solve: every batch shape of m problems shares it.
-    size = math.prod(batch)
-    R, t = _solve_batch(
+    R, t = _solve_batch(*_flatten(X, xy, w, batch, dtype))
+    return _restore(R, t, batch, out_dtype)
+
+
+# The casts and reshapes around the solve as one compiled call each: a dozen eager
+# operations would cost more than solving one problem.
+@functools.partial(jax.jit, static_argnames=("batch", "dtype"))
+def _flatten(X: Array, xy: Array, w: Array | None, batch: tuple[int, ...], dtype) -> tuple:
+    n, size = X.shape[-2], math.prod(batch)
+    w = jnp.ones((n,), dtype) if w is None else w.astype(dtype)
+    return (
         jnp.broadcast_to(X.astype(dtype), batch + (n, 3)).reshape(size, n, 3),
         jnp.broadcast_to(xy.astype(dtype), batch + (n, 2)).reshape(size, n, 2),
         jnp.broadcast_to(w, batch + (n,)).reshape(size, n),
     )
-    return R.reshape(batch + (3, 3)).astype(out_dtype), t.reshape(batch + (3,)).astype(out_dtype)
+
+
+@functools.partial(jax.jit, static_argnames=("batch", "dtype"))
+def _restore(R: Array, t: Array, batch: tuple[int, ...], dtype) -> tuple[Array, Array]:
+    return R.reshape(batch + (3, 3)).astype(dtype), t.reshape(batch + (3,)).astype(dtype)
