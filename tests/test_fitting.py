@@ -385,10 +385,14 @@ def test_repeated_eager_calls_compile_nothing():
     try:
         d = _rigid_data(0.0)
         p = fitting.synthetic_pnp_problems(np.random.default_rng(0), 8, 10)
+        fx, fy, cx, cy = p.intrinsics
+        xy = np.stack([(p.uv[..., 0] - cx) / fx, (p.uv[..., 1] - cy) / fy], axis=-1)
         calls = [
             lambda: fitting.fit_rigid(d.P, d.Q),
             lambda: fitting.fit_camera_pose(p.X, p.uv, fitting.pinhole, p.intrinsics),
             lambda: fitting.fit_rigid(d.P, d.Q, options=fitting.FitOptions(loss="huber")),
+            lambda: fitting.solve_pnp(p.X, xy),
+            lambda: fitting.solve_pnp(p.X[0], xy[0], np.ones(10)),
         ]
         counts = []
         for call in calls:
@@ -399,7 +403,7 @@ def test_repeated_eager_calls_compile_nothing():
     finally:
         monitoring.unregister_event_duration_listener(listener)
     assert len(compiles) > 0  # the listener sees compilations at all
-    assert counts == [0, 0, 0]
+    assert counts == [0, 0, 0, 0, 0]
 
 
 # ---------------------------------------------------------------------------
