@@ -164,7 +164,7 @@ def _ransac_camera(
 
     def refit(R, t, mask, certify):
         return fit_camera_prepared(X, uv, pinhole, camera, R, t, mask.astype(X.dtype),
-                           pinhole_in_front, options, certify)  # fmt: skip
+                                   pinhole_in_front, options, certify)  # fmt: skip
 
     data = (X, uv, normalised_coordinates(uv, camera))
     return _estimate(keys, data, residuals, hypothesize, refit, threshold * threshold,
