@@ -50,9 +50,10 @@ _STARTS = 9
 # After _SCREEN_STEPS steps from all 2 * _STARTS starts only the KEPT best go on (those
 # in front of the camera first, one per basin: a candidate within _SAME_BASIN of a better
 # one ranks last). Most starts share a basin; a planar scene has two basins in front
-# and their twins behind (equal error: R Rz(pi), -t). Against all starts run to the end
-# (8,000 noisy problems per kind): the same minimum or a lower one on general scenes and
-# planar ones of 8 or more points; a higher one on 2-7 of the planar 4-6 point ones.
+# and their twins behind (equal error: R Rz(pi), -t). With eight kept, against all starts
+# run to the end (8,000 noisy problems per kind): the same minimum or a lower one on
+# general scenes and planar ones of 8 or more points; a higher one on 2-7 of the planar
+# 4-6 point ones.
 # Four kept cost a fifth less than eight and, against eight kept and 40 steps (2,000
 # problems per kind), end elsewhere as often as eight do (planar 4 points: 5 against 4
 # problems; 8 points: 1 and 1; none on general scenes of 4-100 points or planar 6 and
